@@ -85,9 +85,53 @@ def test_direct_attack_end_to_end_and_deterministic(splits, tiny_cfg, tmp_path):
     assert (tmp_path / "a" / "attacker.safetensors").is_file()
 
 
-def test_mean_image_attack(splits, tiny_cfg, tmp_path):
+def test_mean_image_attack_predicts_the_training_mean(splits, tiny_cfg, tmp_path):
+    from ninjadesc.features.samples import prepare_targets
+
     m = run_attack(tiny_cfg, resolve("mean-image"), splits["train"], splits["val"], splits["test"], tmp_path, DistInfo())
     assert m["arch"] == "mean-image" and m["steps"] == 0 and m["n_images"] == 3
+    # independently: the mean of the training targets (with their mirrors), scored by scikit-image
+    train_targets, _ = prepare_targets(splits["train"], tiny_cfg, flips=True)
+    mean = train_targets.mean(0).permute(1, 2, 0).double().numpy()
+    test_targets, _ = prepare_targets(splits["test"], tiny_cfg)
+    ssim = [structural_similarity(mean, t.permute(1, 2, 0).double().numpy(), channel_axis=-1, data_range=1.0)
+            for t in test_targets]
+    assert m["per_image"]["ssim"] == pytest.approx(ssim, abs=1e-6)
+    # and it is not the mean of the test photos (that would leak the test set)
+    leak = test_targets.mean(0).permute(1, 2, 0).double().numpy()
+    assert m["ssim"] != pytest.approx(float(np.mean([structural_similarity(
+        leak, t.permute(1, 2, 0).double().numpy(), channel_axis=-1, data_range=1.0) for t in test_targets])), abs=1e-4)
+
+
+def test_attacker_trains_on_train_selects_on_val_scores_on_test(splits, tiny_cfg, tmp_path, monkeypatch):
+    """Spy on what the attacker's training, its checkpoint selection and the final scoring see."""
+    import ninjadesc.evaluation.attack as attack_mod
+    import ninjadesc.inverter as inverter
+
+    seen = {"train": [], "validate": [], "score": []}
+    real_train, real_predict = inverter.train_inversion, inverter.predict
+
+    def spy_train(tr, va, *a, **k):
+        seen["train"].append(set(tr.names))
+        return real_train(tr, va, *a, **k)
+
+    def spy_validate(phi, samples, *a, **k):  # predict as train_inversion's validation calls it
+        seen["validate"].append(set(samples.names))
+        return real_predict(phi, samples, *a, **k)
+
+    def spy_score(phi, samples, *a, **k):  # predict as run_attack calls it for the final scores
+        seen["score"].append(set(samples.names))
+        return real_predict(phi, samples, *a, **k)
+
+    monkeypatch.setattr(attack_mod, "train_inversion", spy_train)
+    monkeypatch.setattr(inverter, "predict", spy_validate)
+    monkeypatch.setattr(attack_mod, "predict", spy_score)
+    m = run_attack(tiny_cfg, resolve("raw:sift"), splits["train"], splits["val"], splits["test"], tmp_path, DistInfo())
+    names = {k: set(v.names) for k, v in splits.items()}
+    assert seen["train"] == [names["train"]]
+    assert seen["validate"] and all(v == names["val"] for v in seen["validate"])
+    assert seen["score"] == [names["test"]]
+    assert set(m["per_image"]["names"]) == names["test"]
 
 
 def test_nn_attack_returns_database_entries():
@@ -112,11 +156,46 @@ def ninja_run(splits, tmp_path_factory):
 def test_database_attack_modes_end_to_end(mode, ninja_run, splits, tiny_cfg, tmp_path):
     m = run_attack(tiny_cfg, resolve(str(ninja_run)), splits["train"], splits["val"], splits["test"], tmp_path,
                    DistInfo(), mode=mode)
-    assert m["mode"] == mode and m["database_size"] > 0 and 0 <= m["ssim"] <= 1
-    if mode == "oracle":
-        d = m["distance_vs_k"]
-        ks = sorted(d, key=int)
-        assert all(d[a] >= d[b] - 1e-6 for a, b in zip(ks, ks[1:]))  # more candidates, closer to the truth
+    assert m["mode"] == mode and m["database_size"] > 0
+    # every estimate of the true base descriptors beats a random database entry
+    for key, dist in m["estimate_distance"].items():
+        assert dist < m["random_database_distance"], (key, dist, m["random_database_distance"])
+    if mode == "oracle":  # the best of one candidate is the nearest neighbour itself
+        nn_m = run_attack(tiny_cfg, resolve(str(ninja_run)), splits["train"], splits["val"], splits["test"],
+                          tmp_path / "nn", DistInfo(), mode="nn")
+        assert m["distance_vs_k"]["1"] == pytest.approx(nn_m["estimate_distance"]["nn"])
+
+
+def test_oracle_pick_is_the_closest_candidate_brute_force():
+    from ninjadesc.evaluation.attack import oracle_pick
+
+    g = torch.Generator().manual_seed(0)
+    db = torch.nn.functional.normalize(torch.randn(40, 8, generator=g), dim=1)
+    truth = torch.nn.functional.normalize(torch.randn(5, 8, generator=g), dim=1)
+    nbrs = torch.randint(0, 40, (5, 6), generator=g)
+    got = oracle_pick(nbrs, db, truth)
+    for i in range(5):
+        best = min(nbrs[i].tolist(), key=lambda j: float((db[j] - truth[i]).norm()))
+        assert torch.equal(got[i], db[best])
+
+
+def test_raw_attack_reuse_checks_its_provenance(ninja_run, splits, tiny_cfg, tmp_path):
+    """--raw-attack refuses an attacker trained on other photos or another preset, naming both."""
+    raw = run_attack(tiny_cfg, resolve("raw:sift"), splits["train"], splits["val"], splits["test"], tmp_path / "raw",
+                     DistInfo())
+    assert raw["provenance"]["train_fingerprint"] == splits["train"].fingerprint()
+    m = run_attack(tiny_cfg, resolve(str(ninja_run)), splits["train"], splits["val"], splits["test"], tmp_path / "ok",
+                   DistInfo(), mode="nn", raw_attack=tmp_path / "raw")
+    assert m["mode"] == "nn"
+    fewer = ImageSet(splits["train"].names[:-1], splits["train"].paths[:-1])
+    with pytest.raises(NinjaError, match="training photos differ") as e:
+        run_attack(tiny_cfg, resolve(str(ninja_run)), fewer, splits["val"], splits["test"], tmp_path / "bad",
+                   DistInfo(), mode="nn", raw_attack=tmp_path / "raw")
+    assert splits["train"].fingerprint() in str(e.value) and fewer.fingerprint() in str(e.value)
+    other = tiny_cfg.with_overrides({"preset": "demo"})
+    with pytest.raises(NinjaError, match="preset"):
+        run_attack(other, resolve(str(ninja_run)), splits["train"], splits["val"], splits["test"], tmp_path / "bad2",
+                   DistInfo(), mode="nn", raw_attack=tmp_path / "raw")
 
 
 def test_attack_on_a_run_and_a_feature_file_and_the_report(ninja_run, splits, photo_sets, tmp_path):

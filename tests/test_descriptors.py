@@ -5,7 +5,8 @@ from conftest import photo
 from safetensors.torch import save_file
 
 from ninjadesc.data.images import resize_crop, to_gray
-from ninjadesc.features.descriptors import BASE_NAMES, REGISTRY, build_base, load_state_dict_file
+from ninjadesc.features.descriptors import BASE_NAMES, REGISTRY, build_base
+from ninjadesc.weights import load_state_dict_file
 from ninjadesc.features.keypoints import harris
 from ninjadesc.features.patches import keypoint_patches
 from ninjadesc.utils import NinjaError

@@ -75,11 +75,49 @@ def test_sos_guard_excludes_duplicates_from_mining():
     assert float(d[0, 1]) < 0.008
 
 
-def test_sos_gradients_flow_through_unmined_paths_only():
-    a = F.normalize(torch.randn(8, 16), dim=1).requires_grad_()
-    p = F.normalize(torch.randn(8, 16), dim=1).requires_grad_()
-    sos_loss(a, p).backward()
-    assert a.grad.abs().sum() > 0 and p.grad.abs().sum() > 0
+def _fixed_mining_sos(a: torch.Tensor, p: torch.Tensor, knn: int = 8) -> torch.Tensor:
+    """DESIGN §3's loss with every mining choice made first (in plain Python, on detached
+    values) and then held constant: the function whose gradient the SOS loss must have."""
+    n = a.shape[0]
+    L, R, LR = (torch.sqrt((2 - 2 * x @ y.t()).abs() + 1e-6) for x, y in ((a, a), (p, p), (a, p)))
+    Ld, Rd, LRd = L.detach().tolist(), R.detach().tolist(), LR.detach().tolist()
+    picks = []  # (matrix, row, col) of each anchor's hardest negative
+    for i in range(n):
+        cands = [(LRd[i][j], "LR", i, j) for j in range(n) if j != i and LRd[i][j] > 0.008]
+        cands += [(Ld[i][j], "L", i, j) for j in range(n) if j != i and Ld[i][j] > 0.008]
+        cands += [(LRd[j][i], "LR", j, i) for j in range(n) if j != i and LRd[j][i] > 0.008]
+        cands += [(Rd[j][i], "R", j, i) for j in range(n) if j != i and Rd[j][i] > 0.008]
+        picks.append(min(cands)[1:])
+    mats = {"L": L, "R": R, "LR": LR}
+    d_neg = torch.stack([mats[m][r, c] for m, r, c in picks])
+    fos = torch.clamp(1 + LR.diagonal() - d_neg, min=0).pow(2).mean()
+    A = torch.zeros(n, n, dtype=torch.bool)
+    for M in (Ld, Rd, LRd):
+        for i in range(n):
+            for _, j in sorted((M[i][j], j) for j in range(n) if j != i)[:min(knn, n - 1)]:
+                A[i, j] = True
+    A = (A | A.t()) & ~torch.eye(n, dtype=torch.bool)
+    sos = torch.sqrt(((L - R).pow(2) * A).sum(1) + 1e-6).mean()
+    return fos + sos
+
+
+@pytest.mark.parametrize("n", [6, 24])
+def test_sos_gradients_flow_through_unmined_paths_only(n):
+    """Mining (hardest negatives, the kNN mask) is a choice, not a path for gradients: the loss's
+    gradient equals that of the same loss with the choices held fixed, entry by entry — so a
+    descriptor gets gradient only as a positive, as a mined negative, or through the masked
+    second-order term."""
+    torch.manual_seed(n)
+    a0 = F.normalize(torch.randn(n, 16, dtype=torch.float64), dim=1)
+    p0 = F.normalize(a0 + 0.5 * torch.randn(n, 16, dtype=torch.float64), dim=1)
+    grads = []
+    for fn in (sos_loss, _fixed_mining_sos):
+        a, p = a0.clone().requires_grad_(), p0.clone().requires_grad_()
+        fn(a, p).backward()
+        grads.append((a.grad, p.grad))
+    assert torch.allclose(grads[0][0], grads[1][0], atol=1e-10)
+    assert torch.allclose(grads[0][1], grads[1][1], atol=1e-10)
+    assert grads[0][0].abs().sum() > 0 and grads[0][1].abs().sum() > 0
 
 
 class TwoTaps(nn.Module):

@@ -6,6 +6,7 @@ import sys
 
 import pytest
 import torch
+import torch.nn as nn
 from click.testing import CliRunner
 
 from ninjadesc.cli import cli
@@ -68,13 +69,80 @@ def test_theta_step_moves_theta_only_and_phi_step_moves_phi_only(data):
     assert not _same(p1, _params(phi))
 
 
+def _recon_now(ninja, phi, batch, size):
+    """L_recon of eval-mode Θ through a fixed Φ on one image batch."""
+    from ninjadesc.features.sparse import sparse_map
+
+    ninja.eval()
+    with torch.no_grad():
+        enc = torch.zeros_like(batch["desc"])
+        enc[batch["valid"]] = ninja(batch["desc"][batch["valid"]])
+        maps, _ = sparse_map(batch["px"], enc, batch["valid"], size)
+        return float((phi.eval()(maps) - batch["image"]).abs().mean())
+
+
+def test_theta_steps_at_large_lambda_raise_the_reconstruction_loss(data):
+    """The Θ-step *maximises* L_recon through a frozen Φ: with a sign flip (util + λ·recon) the
+    same steps lower it, which is what λ < 0 does here."""
+    cfg = data.cfg
+    torch.manual_seed(0)
+    ninja = NinjaNet.from_conf(cfg.ninja)
+    # a fixed Φ whose output depends strongly on the descriptors at the keypoints
+    phi = nn.Sequential(nn.Conv2d(128, 3, 5, padding=2), nn.Sigmoid())
+    with torch.no_grad():
+        phi[0].weight.mul_(30)
+    batch = data.train[torch.arange(4)]
+    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    before = _recon_now(ninja, phi, batch, cfg.images.size)
+    after = {}
+    for lam in (100.0, -100.0):
+        n = copy.deepcopy(ninja)
+        opt = torch.optim.Adam(n.parameters(), lr=1e-3)
+        for _ in range(10):
+            theta_step(n, MultiForward(n), phi, opt, lam, a, p, batch, ReconstructionLoss(None), cfg.images.size)
+        after[lam] = _recon_now(n, phi, batch, cfg.images.size)
+    assert after[100.0] > before + 0.002, (before, after)
+    assert after[-100.0] < before - 0.001, (before, after)
+
+
+def test_one_concatenated_forward_per_step_for_batchnorm_statistics(data):
+    """Eval-mode NinjaNet must not depend on which of a step's batches came last: anchors,
+    positives and image keypoints go through Θ as one batch, and the running statistics are
+    updated once per step, from all of them."""
+    cfg = data.cfg
+    torch.manual_seed(0)
+    ninja = NinjaNet.from_conf(cfg.ninja)
+    batch = data.train[torch.arange(4)]
+    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    seen = []
+    hook = ninja.pre[2].register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[0]))
+    opt = torch.optim.SGD(ninja.parameters(), lr=0.0)  # no weight change: only the statistics move
+    theta_step(ninja, MultiForward(ninja), build_inversion("unet", 128, cfg.inversion.widths), opt, 1.0, a, p, batch,
+               ReconstructionLoss(None), cfg.images.size)
+    hook.remove()
+    assert seen == [64 + 64 + int(batch["valid"].sum())]
+    assert int(ninja.pre[2].num_batches_tracked) == 1 and int(ninja.norm.num_batches_tracked) == 1
+    # the order of the inputs does not matter: the same statistics, the same eval-mode output
+    torch.manual_seed(0)
+    n1, n2 = NinjaNet(dropout=0.0), NinjaNet(dropout=0.0)  # no dropout masks tied to row order
+    n2.load_state_dict(n1.state_dict())
+    x = batch["desc"][batch["valid"]]
+    for net, order in ((n1, (a, p, x)), (n2, (x, p, a))):
+        net.train()
+        torch.manual_seed(1)
+        MultiForward(net)(*order)
+    probe = data.val.desc[data.val.valid][:50]
+    assert torch.allclose(n1.encode(probe), n2.encode(probe), atol=1e-5)
+
+
 def test_lambda_zero_reproduces_stage_one(data, tmp_path):
     cfg = data.cfg
     n_steps = len(data.pairs) // cfg.joint_stage.patch_batch
     cfg1 = cfg.with_overrides({"utility_stage.lr": 1e-3, "utility_stage.batch": cfg.joint_stage.patch_batch,
                                "utility_stage.epochs": 2})
+    # the same selection rule as stage 1 (the paper's FPR95), so both keep the same epoch
     cfg3 = cfg.with_overrides({"joint_stage.lr": 1e-3, "joint_stage.lr_sift": 1e-3, "joint_stage.epochs": 2,
-                               "joint_stage.steps_per_epoch": n_steps})
+                               "joint_stage.steps_per_epoch": n_steps, "joint_stage.select": "fpr95"})
     torch.manual_seed(0)
     init = NinjaNet.from_conf(cfg.ninja)
     a, b = copy.deepcopy(init), copy.deepcopy(init)
@@ -181,3 +249,33 @@ def test_torchrun_two_processes_match_single_process(photo_sets, tmp_path):
         # same data, same global batch, gradients averaged across ranks: only the batch-norm
         # statistics and the in-batch mining (over each rank's half batch) differ
         assert abs(ha[-1][key] - hb[-1][key]) < 0.1, (stage, ha[-1][key], hb[-1][key])
+
+
+def test_joint_stage_phi_steps_and_adversary_reset(data, tmp_path, monkeypatch):
+    """``phi_steps`` Φ-steps per Θ-step, each on its own image batch; ``phi_reset_every`` really
+    re-initialises Φ (fresh weights, empty optimiser state) on schedule."""
+    import ninjadesc.training.stages as stages
+
+    cfg = data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 4,
+                                   "joint_stage.phi_steps": 2, "joint_stage.phi_reset_every": 3})
+    calls = {"phi": [], "reset": []}
+    real_phi_step, real_reset = stages.phi_step, stages.reset_adversary
+
+    def spy_phi_step(ninja, phi, phi_fwd, opt, batch, *a, **k):
+        calls["phi"].append(batch["image"].sum().item())
+        return real_phi_step(ninja, phi, phi_fwd, opt, batch, *a, **k)
+
+    def spy_reset(phi, opt, cfg_, seed, step):
+        before = [p.detach().clone() for p in phi.parameters()]
+        real_reset(phi, opt, cfg_, seed, step)
+        calls["reset"].append((step, not _same(before, _params(phi)), len(opt.state)))
+
+    monkeypatch.setattr(stages, "phi_step", spy_phi_step)
+    monkeypatch.setattr(stages, "reset_adversary", spy_reset)
+    torch.manual_seed(0)
+    ninja = NinjaNet.from_conf(cfg.ninja)
+    phi = build_inversion("unet", 128, cfg.inversion.widths)
+    stage_joint(ninja, phi, 1.0, data.pairs, data.val_pairs, data.train, data.val, cfg, tmp_path, DistInfo(),
+                recon=data.recon)
+    assert len(calls["phi"]) == 8 and len(set(calls["phi"][:2])) == 2  # two different batches per step
+    assert calls["reset"] == [(3, True, 0)]

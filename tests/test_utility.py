@@ -256,3 +256,139 @@ def test_training_on_phototour_pairs(tmp_path, photo_sets):
     cfg = get_preset("tiny").with_overrides({"pairs.source": f"phototour:{tmp_path / 'pt'}", "pairs.n_train": 256})
     m = main(cfg, image_set(photo_sets["train"]), image_set(photo_sets["val"]), tmp_path / "run", DistInfo())
     assert m["n_train_pairs"] == 256 and m["n_val_pairs"] > 0
+
+
+# --------------------------------------------------------------------------- MMA protocol details
+def _pair_folder(root, name, img1, img2, H):
+    seq = root / name
+    seq.mkdir(parents=True)
+    Image.fromarray(img1).save(seq / "1.png")
+    Image.fromarray(img2).save(seq / "2.png")
+    np.savetxt(seq / "H_1_2", H)
+    return seq
+
+
+@pytest.mark.parametrize("max_side", [160, 320, 1000])
+def test_mma_thresholds_are_in_native_pixels_whatever_the_working_size(tmp_path, max_side):
+    # the same 320-px photo twice, with a homography that claims a 1.2 px shift: every correct
+    # match is off by exactly 1.2 native pixels (0.6 working pixels when detection runs at half size)
+    a = np.ascontiguousarray(photo("astronaut")[::2, ::2][:320, :320])
+    H = np.array([[1, 0, 1.2], [0, 1, 0], [0, 0, 1]], float)
+    _pair_folder(tmp_path, "v_shift", a, a, H)
+    cfg = get_preset("tiny").with_overrides({"images.match_max_side": max_side})
+    m = evaluate_mma(resolve("raw:sift"), read_sequences(tmp_path), cfg)
+    assert m["mean_matches"] > 20 and m["mma_pixels"] == "native" and m["working_max_side"] == max_side
+    assert m["mma"]["1"] == 0.0
+    assert m["mma"]["2"] == pytest.approx(1.0)
+
+
+def test_mma_scores_a_pair_without_matches_as_zero(tmp_path):
+    a = np.ascontiguousarray(photo("astronaut")[::2, ::2][:200, :200])
+    flat = np.full_like(a, 128)  # no keypoints, so no match at all
+    _pair_folder(tmp_path, "v_same", a, a, np.eye(3))
+    _pair_folder(tmp_path, "v_flat", a, flat, np.eye(3))
+    m = evaluate_mma(resolve("raw:sift"), read_sequences(tmp_path), get_preset("tiny"))
+    per = m["per_sequence"]
+    assert per["v_flat"]["mean_matches"] == 0 and per["v_flat"]["mma"]["3"] == 0.0
+    assert per["v_same"]["mma"]["3"] == pytest.approx(1.0)
+    assert m["mma"]["3"] == pytest.approx(0.5)  # the empty pair counts, as a zero
+
+
+# --------------------------------------------------------------------------- patch tasks, hand-worked
+def _hp_sequences(n_seq, n_points, n_targets=5, seed=0):
+    """HPatches sequences whose patches only need texture (the retrieval query filter)."""
+    from ninjadesc.evaluation.hpatches import HPSequence
+
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for s in range(n_seq):
+        patches = {"ref": torch.rand(n_points, 1, 65, 65, generator=g)}
+        for lv in ("e", "h", "t"):
+            for t in range(1, n_targets + 1):
+                patches[f"{lv}{t}"] = torch.rand(n_points, 1, 65, 65, generator=g)
+        out.append(HPSequence(f"v_s{s}", patches))
+    return out
+
+
+def test_verification_hand_worked():
+    from ninjadesc.evaluation.hpatches import verification
+
+    seqs = _hp_sequences(2, 6)
+    # every descriptor of a sequence is that sequence's axis: positives and intra-sequence negatives
+    # are all at distance 0, inter-sequence negatives at sqrt(2)
+    descs = [{k: torch.eye(4)[s].expand(6, 4).clone() for k in seq.patches} for s, seq in enumerate(seqs)]
+    r = verification(seqs, descs, n_pairs=10, seed=0)
+    # inter: every positive ranks before every negative -> AP 1. intra: ties keep the input order,
+    # negatives first (10 of them), then the 2 positives (a fifth as many): the curve starts at
+    # (0, 1), drops to (0, ~0) after the negatives, then (1/2, 1/11) and (1, 2/12):
+    # AP = 1/2 * (0 + 1/11) / 2 + 1/2 * (1/11 + 2/12) / 2 = 23/264
+    for lv in ("e", "h", "t"):
+        assert r["verification"][f"{lv}_inter"] == pytest.approx(1.0)
+        assert r["verification"][f"{lv}_intra"] == pytest.approx(23 / 264, abs=1e-9)
+    assert r["verification_map"] == pytest.approx((1 + 23 / 264) / 2, abs=1e-9)
+
+
+def test_retrieval_hand_worked():
+    from ninjadesc.evaluation.hpatches import retrieval
+
+    n_points = 95
+    seqs = _hp_sequences(2, n_points)
+    # orthogonal construction: each reference sits 0.3 from every reference of the other sequence;
+    # each query's five targets sit at 0.1, 0.1, 0.1, 0.5, 0.5 from it
+    dim = 2 + 2 * n_points * 16
+    eye = torch.eye(dim, dtype=torch.float64)
+    r = math.sqrt(0.09 / 2)  # |q_a - q_b|^2 = 2 r^2 = 0.09
+    descs, axis = [], 0
+    for s in range(2):
+        ref = torch.stack([r * eye[axis + i] for i in range(n_points)])
+        axis += n_points
+        d = {"ref": ref}
+        for lv in ("e", "h", "t"):
+            for t, delta in zip(range(1, 6), (0.1, 0.1, 0.1, 0.5, 0.5)):
+                d[f"{lv}{t}"] = ref + delta * eye[axis:axis + n_points]
+                axis += n_points
+        descs.append(d)
+    out = retrieval(seqs, descs, max_distractors=20_000, n_queries=10, seed=0)
+    # pool 100 = the 5 positives + the 95 references of the other sequence: ranked 3 positives,
+    # 95 distractors, 2 positives. AP (trapezoid): 3/5 at precision 1, then (3/5, 3/98) → (4/5, 4/99)
+    # → (1, 5/100)
+    expect = 0.6 + 0.2 * (3 / 98 + 4 / 99) / 2 + 0.2 * (4 / 99 + 5 / 100) / 2
+    assert out["retrieval_pool"] == [100]
+    assert out["retrieval_map"] == pytest.approx(expect, abs=1e-9)
+
+
+# --------------------------------------------------------------------------- small inputs do not crash
+def test_utility_on_one_identity_pair_reports_mma_and_skips_the_rest(tmp_path):
+    a = np.ascontiguousarray(photo("astronaut")[::2, ::2][:200, :200])
+    _pair_folder(tmp_path / "seqs", "only_pair", a, a, np.eye(3))
+    r = CliRunner().invoke(cli, ["utility", "--sequences", str(tmp_path / "seqs" / "only_pair"), "--descriptor",
+                                 "raw:sift", "--preset", "tiny", "--out", str(tmp_path / "u")])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "u" / "metrics.json").read_text())
+    assert m["n_pairs"] == 1 and m["mma"]["3"] == pytest.approx(1.0)
+    # one sequence: no distractors for retrieval (null, with the reason), the rest is measured
+    assert m["retrieval_map"] is None and "two sequences" in m["skipped"]["retrieval"]
+    assert m["verification_map"] is not None and m["matching_map"] is not None
+    assert m["fpr95"] is not None and m["fpr95_negatives_other_sequence"] == 0
+
+
+def test_utility_takes_several_sequence_folders_of_two_image_pairs_with_other_sizes(tmp_path):
+    a = np.ascontiguousarray(photo("astronaut")[::2, ::2][:200, :240])
+    b = np.ascontiguousarray(photo("coffee")[::2, ::2][:150, :200])
+    small = np.ascontiguousarray(a[::2, ::2])  # image 2 at half size: H maps 1 → 2 with a 0.5 scale
+    S = np.array([[0.5, 0, -0.25], [0, 0.5, -0.25], [0, 0, 1]])  # pixel centres at integers
+    _pair_folder(tmp_path / "one", "v_half", a, small, S)
+    seq = _pair_folder(tmp_path / "two", "i_coffee", b, b, np.eye(3))
+    (seq / "1.png").rename(seq / "1.jpg")  # a .jpg name holding PNG data is still read by content
+    r = CliRunner().invoke(cli, ["utility", "--sequences", str(tmp_path / "one"), "--sequences", str(tmp_path / "two"),
+                                 "--descriptor", "raw:sift", "--preset", "tiny", "--out", str(tmp_path / "u")])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "u" / "metrics.json").read_text())
+    assert set(m["per_sequence"]) == {"v_half", "i_coffee"} and m["n_sequences"] == 2
+    assert m["per_sequence"]["i_coffee"]["mma"]["1"] == pytest.approx(1.0)
+    assert m["per_sequence"]["v_half"]["mma"]["5"] > 0.5  # half-size image matched through the scaled H
+    assert m["fpr95"] is not None and m["fpr95_negatives_same_sequence"] > 0 and m["fpr95_negatives_other_sequence"] > 0
+    # two folders with one sequence name each are fine; the same name twice is refused
+    r = CliRunner().invoke(cli, ["utility", "--sequences", str(tmp_path / "two"), "--sequences", str(tmp_path / "two"),
+                                 "--descriptor", "raw:sift", "--preset", "tiny", "--out", str(tmp_path / "u2")])
+    assert r.exit_code == 2 and "named 'i_coffee'" in r.output

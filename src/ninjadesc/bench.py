@@ -41,10 +41,11 @@ def lam_name(lam: float) -> str:
 
 
 class Bench:
-    def __init__(self, cfg: Config, images: dict[str, ImageSet], sequences: str | Path, bases: list[str],
+    def __init__(self, cfg: Config, images: dict[str, ImageSet], sequences: str | Path | list[str | Path], bases: list[str],
                  weights: dict[str, str], lams: list[float], out: Path, d: DistInfo,
                  cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False):
-        self.cfg, self.images, self.sequences = cfg, images, Path(sequences)
+        self.cfg, self.images = cfg, images
+        self.sequences = [Path(sequences)] if isinstance(sequences, (str, Path)) else [Path(p) for p in sequences]
         self.bases, self.weights, self.lams = bases, weights, lams
         self.out, self.d, self.cache_dir, self.command, self.skip_bad = Path(out), d, cache_dir, command, skip_bad
         self.did_work = False
@@ -118,7 +119,8 @@ class Bench:
                 lcfg.save(run / "config.yaml")
             r3 = train_stage_3(data, theta, phi, run, self.d, resume=True)
             m = {"base": base, "lambda": lam, "preset": cfg.preset, "stages": {**r12, "stage3_joint": r3},
-                 "final_val_fpr95": r3["best_score"], "wall_s": time.perf_counter() - t0,
+                 "final_val_fpr95": r3["best_score"], "stage3_select": lcfg.joint_stage.select,
+                 "stage3_selected_epoch": r3["best_epoch"], "wall_s": time.perf_counter() - t0,
                  "stages12_from": str(s12)}
             if self.d.is_main:
                 write_json(run / "metrics.json", m)
@@ -204,7 +206,7 @@ def attack_row(a: dict[str, Any]) -> dict[str, Any]:
 def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
     out: dict[str, Any] = {"preset": bench.cfg.preset, "seed": bench.cfg.runtime.seed, "bases": {},
                            "lams": bench.lams, "command": bench.command, "environment": environment(),
-                           "images": {k: len(v) for k, v in bench.images.items()}, "sequences": str(bench.sequences),
+                           "images": {k: len(v) for k, v in bench.images.items()}, "sequences": ", ".join(map(str, bench.sequences)),
                            "config": bench.cfg.to_dict()}
     total = 0.0
     for base, b in per_base.items():

@@ -182,9 +182,11 @@ def convert(run_dir, features, out, weights) -> None:
 @click.option("--pairs", default=None, help="generated | phototour:ROOT | sequences:DIR (pairs.source)")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="run folder")
 @click.option("--resume", is_flag=True, help="continue from the run folder's last checkpoints")
+@click.option("--stages-from", type=click.Path(file_okay=False), default=None,
+              help="run stage 3 only, starting from the stages 1–2 of this run (or bench stages12) folder")
 @config_options()
 def train(images_all, split, skip_bad_images, train_images, val_images, base, weights, lam, pairs, out, resume,
-          cache, cfg: Config) -> None:
+          stages_from, cache, cfg: Config) -> None:
     """Train NinjaNet for a base descriptor: the three stages into a run folder."""
     from ninjadesc.training.train import main
 
@@ -200,12 +202,13 @@ def train(images_all, split, skip_bad_images, train_images, val_images, base, we
     cfg = cfg.with_overrides(over) if over else cfg
     sets = resolve_images(cfg, ("train", "val"), images_all, split, {"train": train_images, "val": val_images})
     d = _dist_device(cfg)
-    m = main(cfg, sets["train"], sets["val"], out, d, resume, cache, skip_bad_images)
+    m = main(cfg, sets["train"], sets["val"], out, d, resume, cache, skip_bad_images, stages_from)
     if d.is_main:
         st = m["stages"]
-        click.echo(f"run {out}: stage 1 FPR95 {st['stage1_utility']['best_score']:.4f}, stage 2 SSIM "
-                   f"{st['stage2_inversion']['best_score']:.3f}, stage 3 FPR95 {m['final_val_fpr95']:.4f} "
-                   f"({m['wall_s']:.0f} s)")
+        s12 = (f"stage 1 FPR95 {st['stage1_utility']['best_score']:.4f}, stage 2 SSIM "
+               f"{st['stage2_inversion']['best_score']:.3f}, " if "stage1_utility" in st else f"stages 1–2 from {stages_from}, ")
+        click.echo(f"run {out}: {s12}stage 3 FPR95 {m['final_val_fpr95']:.4f} (epoch {m['stage3_selected_epoch'] + 1} "
+                   f"kept, rule {m['stage3_select']}) ({m['wall_s']:.0f} s)")
 
 
 @cli.command()
@@ -223,7 +226,8 @@ def demo(out, preset, overrides) -> None:
 
 # --------------------------------------------------------------------------- evaluation
 @cli.command()
-@click.option("--sequences", required=True, type=click.Path(file_okay=False), help="HPatches-layout sequences")
+@click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
+              help="HPatches-layout sequences (a folder of sequence folders, or one sequence; repeatable)")
 @click.option("--descriptor", "spec", required=True, help="raw:NAME | RUN folder | file:PATH.h5")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="weight file for the descriptor's base")
 @click.option("--compare", multiple=True, help="more descriptors for the same table and plot (NAME=FILE weights "
@@ -237,7 +241,7 @@ def utility(sequences, spec, weights, compare, hpatches, phototour, out, cache, 
     from ninjadesc.evaluation.utility import main
 
     ds = [_resolve_spec(spec, weights)] + [_resolve_spec(c, None) for c in compare]
-    r = main(cfg, sequences, ds, out, hpatches, phototour)
+    r = main(cfg, list(sequences), ds, out, hpatches, phototour)
     click.echo(r["table"], nl=False)
 
 
@@ -308,7 +312,8 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
 
 @cli.command()
 @image_split_options("train", "val", "test")
-@click.option("--sequences", required=True, type=click.Path(file_okay=False), help="HPatches-layout sequences")
+@click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
+              help="HPatches-layout sequences for the utility rows (repeatable)")
 @click.option("--bases", default="sift,hardtfeat", show_default=True, help="comma-separated base descriptors")
 @click.option("--weights", "weights", multiple=True, metavar="NAME=FILE", help="weight file of a base (repeatable)")
 @click.option("--lams", default="0.1,1.0,2.5", show_default=True, help="comma-separated λ values")
@@ -330,7 +335,7 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
     base_list = [b.strip() for b in bases.split(",") if b.strip()]
     lam_list = [float(x) for x in lams.split(",") if x.strip()]
     d = _dist_device(cfg)
-    b = Bench(cfg, sets, sequences, base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
+    b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
               skip_bad_images)
     b.run()
     if d.is_main:

@@ -136,6 +136,11 @@ class JointStageConf:
     steps_per_epoch: int = 500
     patch_batch: int = 968
     image_batch: int = 64
+    phi_steps: int = 1  # Φ-steps per Θ-step (each on its own image batch)
+    phi_reset_every: int = 0  # re-initialise Φ from scratch every this many steps (0: never)
+    # which epoch's Θ is kept: ``last`` (consistent with the objective; the paper's FPR95 rule can
+    # keep an early, less private epoch) or ``fpr95`` (the paper's rule, for reproductions)
+    select: str = "last"
 
 
 @dataclass
@@ -145,6 +150,7 @@ class AttackConf:
     arch: str = "unet"
     widths: list[int] = field(default_factory=lambda: [64, 128, 256, 512, 1024])
     lr: float = 1e-4
+    lr_schedule: str = "constant"  # constant | cosine (to 2 % of lr at the last step)
     batch: int = 64
     steps: int = 25_000
     val_every: int = 1_000

@@ -60,7 +60,7 @@ def _figure(out: Path, cfg, raw, ninja, sets, cache) -> None:
     import torch
 
     from ninjadesc.engine import load_weights
-    from ninjadesc.evaluation.attack import predict, to_channels_last
+    from ninjadesc.inverter import predict, to_channels_last
     from ninjadesc.models.inversion import build_inversion
 
     cols = []

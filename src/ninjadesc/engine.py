@@ -216,8 +216,9 @@ class Stage:
 
     ``train_epoch(epoch) -> dict`` runs the steps of one epoch (and returns mean losses);
     ``validate(epoch) -> dict`` must contain ``score``; ``higher_is_better`` says which way
-    ``score`` improves. ``models`` and ``optimizers`` are checkpointed; the best epoch's models are
-    restored when the stage ends.
+    ``score`` improves. ``keep="best"`` restores the best-scoring epoch's models when the stage
+    ends; ``keep="last"`` keeps the last epoch (validation is still run and logged).
+    ``models`` and ``optimizers`` are checkpointed.
     """
 
     name: str
@@ -229,6 +230,7 @@ class Stage:
     higher_is_better: bool
     seed: int = 0
     metadata: dict[str, Any] = field(default_factory=dict)  # stored with the weights (base, λ, ...)
+    keep: str = "best"  # best | last
 
 
 def run_stage(stage: Stage, folder: Path, d: DistInfo, resume: bool = False,
@@ -264,7 +266,8 @@ def run_stage(stage: Stage, folder: Path, d: DistInfo, resume: bool = False,
         if "score" not in val:
             raise RuntimeError(f"{stage.name}: validate() must return a 'score'")
         score = float(val["score"])
-        improved = best_score is None or (score > best_score if stage.higher_is_better else score < best_score)
+        improved = (stage.keep == "last" or best_score is None
+                    or (score > best_score if stage.higher_is_better else score < best_score))
         if improved:
             best_score, best_epoch = score, epoch
         row = {"epoch": epoch, **{f"train_{k}": v for k, v in train_stats.items()},
@@ -274,7 +277,8 @@ def run_stage(stage: Stage, folder: Path, d: DistInfo, resume: bool = False,
             if improved:
                 save_weights(best_file, stage.models, {**stage.metadata, "epoch": epoch, "score": score})
             _checkpoint(stage, last, epoch, history, best_score, best_epoch)
-            write_json(folder / "log.json", {"history": history, "best_epoch": best_epoch, "best_score": best_score})
+            write_json(folder / "log.json", {"history": history, "best_epoch": best_epoch, "best_score": best_score,
+                                             "keep": stage.keep})
         if on_epoch:
             on_epoch(row)
         barrier(d)
@@ -282,7 +286,7 @@ def run_stage(stage: Stage, folder: Path, d: DistInfo, resume: bool = False,
         load_weights(best_file, stage.models)
     for m in stage.models.values():
         m.eval()
-    return {"history": history, "best_epoch": best_epoch, "best_score": best_score}
+    return {"history": history, "best_epoch": best_epoch, "best_score": best_score, "keep": stage.keep}
 
 
 def _checkpoint(stage: Stage, path: Path, epoch: int, history: list, best_score, best_epoch) -> None:

@@ -6,6 +6,7 @@ whatever it was on disk (greyscale, palette, RGBA, 16-bit, float TIFF).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -157,6 +158,21 @@ class ImageSet:
 
     def __len__(self) -> int:
         return len(self.paths)
+
+    def content_hashes(self) -> list[str]:
+        """SHA-1 of every file's bytes, in order (what split checks and provenance compare)."""
+        out = []
+        for p in self.paths:
+            try:
+                out.append(hashlib.sha1(Path(p).read_bytes()).hexdigest())
+            except OSError as e:
+                raise NinjaError(f"cannot read {p}: {e}") from e
+        return out
+
+    def fingerprint(self) -> str:
+        """One digest of the set's content, independent of file names and order: two folders holding
+        the same photos have the same fingerprint."""
+        return hashlib.sha1("".join(sorted(self.content_hashes())).encode()).hexdigest()[:16]
 
 
 def image_set(folder: str | Path) -> ImageSet:

@@ -57,11 +57,13 @@ class PatchPairs:
 @dataclass
 class LabelledPairs:
     """Patch pairs with match labels for FPR95: ``x``, ``y`` ``(N, 1, 32, 32)``, ``label`` ``(N,)``
-    bool (True = same 3D point)."""
+    bool (True = same 3D point); ``negative_kind`` ``(N,)`` long where known: 0 positive, 1 a
+    negative from the same photo / sequence, 2 one from another."""
 
     x: torch.Tensor
     y: torch.Tensor
     label: torch.Tensor
+    negative_kind: torch.Tensor | None = None
 
 
 # --------------------------------------------------------------------------- generated pairs
@@ -160,13 +162,20 @@ def generate_pairs(images: ImageSet, cfg: Config, n_pairs: int, seed: int, skip_
     return out.take(n_pairs)
 
 
-def labelled_from_pairs(pairs: PatchPairs, seed: int, min_distance: float = 32.0) -> LabelledPairs:
-    """Balanced labelled pairs: every (a_i, p_i) is a positive; each a_i also gets one negative
-    p_j, drawn from the same photo at least ``min_distance`` pixels away where possible (hard, like
-    PhotoTour's negatives from one scene), otherwise from another photo."""
+def labelled_from_pairs(pairs: PatchPairs, seed: int, min_distance: float = 32.0,
+                        same_share: float = 1.0) -> LabelledPairs:
+    """Labelled pairs: every (a_i, p_i) is a positive, and each a_i also gets one negative p_j.
+
+    A share ``same_share`` of the anchors draw theirs from the same photo / sequence, at least
+    ``min_distance`` pixels from the anchor (hard, like PhotoTour's negatives from one scene); the
+    others from another photo / sequence. Where the wanted kind is impossible (no far point in the
+    group, or a single group), the other kind is used; an anchor with neither gets no negative.
+    ``negative_kind`` records which each pair is (0 positive, 1 same group, 2 other group).
+    """
     n = len(pairs)
     g = make_generator(seed, "negatives")
-    j = torch.full((n,), -1, dtype=torch.long)
+    want_same = torch.rand(n, generator=g) < same_share
+    same_j = torch.full((n,), -1, dtype=torch.long)
     if pairs.xy is not None:
         for grp in torch.unique(pairs.group).tolist():
             members = torch.nonzero(pairs.group == grp).flatten()
@@ -177,22 +186,24 @@ def labelled_from_pairs(pairs: PatchPairs, seed: int, min_distance: float = 32.0
             r = torch.rand(members.numel(), members.numel(), generator=g).masked_fill(~far, -1.0)
             best = r.argmax(dim=1)
             ok = far[torch.arange(members.numel()), best]
-            j[members[ok]] = members[best[ok]]
-    rest = torch.nonzero(j < 0).flatten()
-    if rest.numel():  # from another photo
-        cand = torch.randint(0, n, (rest.numel(),), generator=g)
-        for _ in range(10):
-            clash = pairs.group[cand] == pairs.group[rest]
-            if not clash.any():
-                break
-            cand[clash] = torch.randint(0, n, (int(clash.sum()),), generator=g)
-        good = pairs.group[cand] != pairs.group[rest]
-        j[rest[good]] = cand[good]
+            same_j[members[ok]] = members[best[ok]]
+    other_j = torch.full((n,), -1, dtype=torch.long)
+    cand = torch.randint(0, n, (n,), generator=g)
+    for _ in range(10):
+        clash = pairs.group[cand] == pairs.group
+        if not clash.any():
+            break
+        cand[clash] = torch.randint(0, n, (int(clash.sum()),), generator=g)
+    good = pairs.group[cand] != pairs.group
+    other_j[good] = cand[good]
+    use_same = (want_same & (same_j >= 0)) | (other_j < 0)
+    j = torch.where(use_same, same_j, other_j)
+    kind = torch.where(use_same, 1, 2)
     keep = j >= 0
     x = torch.cat([pairs.a, pairs.a[keep]])
     y = torch.cat([pairs.p, pairs.p[j[keep]]])
     label = torch.cat([torch.ones(n, dtype=torch.bool), torch.zeros(int(keep.sum()), dtype=torch.bool)])
-    return LabelledPairs(x, y, label)
+    return LabelledPairs(x, y, label, torch.cat([torch.zeros(n, dtype=torch.long), kind[keep]]))
 
 
 # --------------------------------------------------------------------------- PhotoTour
@@ -250,9 +261,10 @@ def phototour_test_pairs(root: str | Path, name: str, n: int | None = None,
 
 # --------------------------------------------------------------------------- sequences
 def sequence_pairs(sequences, cfg: Config, n_pairs: int, seed: int) -> PatchPairs:
-    """Pairs from homography sequences: DoG frames of image 1 and their projections in image k."""
+    """Pairs from homography sequences: DoG frames of image 1 and their projections in image k;
+    ``group`` is the sequence and ``xy`` the anchor's position in image 1 (working pixels)."""
     kc = cfg.keypoints
-    a_all, p_all, grp = [], [], []
+    a_all, p_all, grp, pos = [], [], [], []
     per = max(1, n_pairs // max(1, sum(len(s.images) - 1 for s in sequences)))
     for si, seq in enumerate(sequences):
         ref, s1 = resize_max_side(seq.load(0), cfg.images.match_max_side)
@@ -273,9 +285,9 @@ def sequence_pairs(sequences, cfg: Config, n_pairs: int, seed: int) -> PatchPair
             a_all.append(extract_patches(g1, kps.lafs[idx]))
             p_all.append(extract_patches(gk, lafs[idx]))
             grp.append(torch.full((idx.numel(),), si, dtype=torch.long))
+            pos.append(kps.xy[idx])
     if not a_all or sum(a.shape[0] for a in a_all) == 0:
         raise NinjaError("no pairs could be cut from the sequences")
-    out = PatchPairs(torch.cat(a_all), torch.cat(p_all), torch.cat(grp))
-    perm = torch.randperm(len(out), generator=make_generator(seed, "seqpairs-order"))
-    out = PatchPairs(out.a[perm], out.p[perm], out.group[perm])
+    perm = torch.randperm(sum(a.shape[0] for a in a_all), generator=make_generator(seed, "seqpairs-order"))
+    out = PatchPairs(torch.cat(a_all)[perm], torch.cat(p_all)[perm], torch.cat(grp)[perm], torch.cat(pos)[perm])
     return out.take(n_pairs)

@@ -93,3 +93,18 @@ def read_sequences(root: str | Path) -> list[Sequence]:
     if not seqs:
         raise NinjaError(f"no sequences in {root} (expected folders holding 1.ppm … N.ppm and H_1_k)")
     return seqs
+
+
+def read_sequence_roots(roots: list[str | Path]) -> list[Sequence]:
+    """The sequences of several folders (each as :func:`read_sequences` reads it), in order given.
+    Two sequences with the same folder name are refused: results are keyed by that name."""
+    seqs: list[Sequence] = []
+    seen: dict[str, Path] = {}
+    for root in roots:
+        for s in read_sequences(root):
+            if s.name in seen:
+                raise NinjaError(f"two sequences are named {s.name!r} ({seen[s.name]} and {Path(root)}); results are "
+                                 f"keyed by the folder name, so rename one")
+            seen[s.name] = Path(root)
+            seqs.append(s)
+    return seqs

@@ -3,7 +3,8 @@
 An attack trains an inversion network Φ on (sparse descriptor map → image) pairs of the attacker's
 training photos, keeps the checkpoint with the best validation SSIM, and scores held-out test
 photos with the DESIGN §3 image metrics. It never reuses the adversary co-trained by
-``ninjadesc train``. The same routine (:func:`train_inversion`) initialises Φ in training stage 2.
+``ninjadesc train``. The same routine (:func:`ninjadesc.inverter.train_inversion`) initialises Φ in
+training stage 2.
 
 Modes (``--mode``):
 
@@ -20,12 +21,9 @@ Modes (``--mode``):
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
-import math
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,126 +33,23 @@ import torch.nn.functional as F
 
 from ninjadesc.config import Config
 from ninjadesc.data.images import ImageSet
-from ninjadesc.engine import DistInfo, Stage, epoch_batches, load_weights, run_stage, save_weights, wrap_ddp
+from ninjadesc.engine import DistInfo, load_weights, save_weights
 from ninjadesc.evaluation.image_metrics import batch_metrics, summarise
 from ninjadesc.evaluation.spec import Descriptor
 from ninjadesc.features.samples import SampleSet
-from ninjadesc.losses import ReconstructionLoss
-from ninjadesc.models.inversion import build_inversion, invert
-from ninjadesc.models.perceptual import build_perceptual
+from ninjadesc.inverter import InversionBudget, predict, to_channels_last, train_inversion
+from ninjadesc.models.inversion import build_inversion
 from ninjadesc.report.figures import image_grid
-from ninjadesc.utils import (NinjaError, amp_dtype, autocast, environment, make_generator, progress,
-                             read_json, write_json)
+from ninjadesc.utils import NinjaError, amp_dtype, environment, make_generator, progress, read_json, write_json
 
 log = logging.getLogger("ninjadesc")
 
 MODES = ("direct", "nn", "oracle", "inverse-mlp")
 
 
-@dataclass
-class InversionBudget:
-    """How a Φ is trained: architecture and optimisation budget (one place: the config)."""
-
-    arch: str
-    widths: list[int]
-    lr: float
-    batch: int
-    steps: int
-    val_every: int
-
-    @classmethod
-    def attack(cls, cfg: Config, arch: str | None = None, steps: int | None = None) -> InversionBudget:
-        a = cfg.attack
-        return cls(arch or a.arch, list(a.widths), a.lr, a.batch, steps or a.steps, a.val_every)
-
-    @classmethod
-    def stage2(cls, cfg: Config) -> InversionBudget:
-        s = cfg.inversion_stage
-        return cls(cfg.inversion.arch, list(cfg.inversion.widths), s.lr, s.batch,
-                   s.epochs * s.steps_per_epoch, s.steps_per_epoch)
-
-
-def recon_loss_from_config(cfg: Config, device: torch.device) -> ReconstructionLoss:
-    backbone = build_perceptual(cfg.recon.perceptual, cfg.recon.weights)
-    return ReconstructionLoss(backbone, cfg.recon.perceptual_weight).to(device)
-
-
-def to_channels_last(m: nn.Module) -> nn.Module:
-    return m.to(memory_format=torch.channels_last)
-
-
-# --------------------------------------------------------------------------- training Φ
-def train_inversion(train: SampleSet, val: SampleSet, cfg: Config, budget: InversionBudget, folder: Path,
-                    d: DistInfo, seed: int, stream: str = "attack", resume: bool = False,
-                    metadata: dict[str, Any] | None = None, phi: nn.Module | None = None,
-                    recon: ReconstructionLoss | None = None) -> tuple[nn.Module, dict[str, Any]]:
-    """Train Φ on ``train`` samples (their ``desc`` are the descriptors under test), selecting the
-    checkpoint with the best mean SSIM on ``val``. Returns (Φ in eval mode, history)."""
-    dev = d.device
-    torch.manual_seed(seed)  # Φ's initial weights depend on the seed only
-    if phi is None:
-        phi = build_inversion(budget.arch, train.desc.shape[-1], budget.widths, cfg.inversion.pretrained,
-                              cfg.inversion.weights)
-    phi = to_channels_last(phi.to(dev))
-    encoder_weights = getattr(phi, "encoder_weights", None)
-    model = wrap_ddp(phi, d)
-    opt = torch.optim.Adam(phi.parameters(), lr=budget.lr, betas=(0.9, 0.999))
-    recon = recon or recon_loss_from_config(cfg, dev)
-    amp = amp_dtype(cfg.runtime.amp, dev)
-    size = train.size
-    epochs = max(1, math.ceil(budget.steps / budget.val_every))
-
-    def train_epoch(epoch: int) -> dict[str, float]:
-        n_steps = min(budget.val_every, budget.steps - epoch * budget.val_every)
-        tot = {"loss": 0.0, "mae": 0.0, "perceptual": 0.0}
-        bar = progress(epoch_batches(len(train), budget.batch, seed, stream, epoch, d, n_steps),
-                       total=n_steps, desc=f"{stream} {epoch + 1}/{epochs}", unit="step")
-        for idx in bar:
-            b = train[idx]
-            with autocast(dev, amp):
-                pred = invert(model, b["px"], b["desc"].to(dev), b["valid"], size)
-                loss, parts = recon(pred, b["image"].to(dev))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            tot["loss"] += float(loss.detach())
-            for k in ("mae", "perceptual"):
-                tot[k] += parts[k]
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-        return {k: v / max(1, n_steps) for k, v in tot.items()}
-
-    def validate(epoch: int) -> dict[str, float]:
-        pred = predict(phi, val, budget.batch, dev, amp)
-        m = summarise(batch_metrics(pred, val.images))
-        return {"score": m["ssim"], "ssim": m["ssim"], "psnr": m["psnr"], "mae": m["mae"]}
-
-    stage = Stage(stream, {"phi": phi}, {"phi": opt}, epochs, train_epoch, validate, higher_is_better=True,
-                  seed=seed, metadata=metadata or {})
-    result = run_stage(stage, folder, d, resume=resume)
-    result["encoder_weights"] = encoder_weights
-    result["amp"] = str(amp).replace("torch.", "") if amp else "fp32"
-    return phi.eval(), result
-
-
-@torch.no_grad()
-def predict(phi: nn.Module, samples: SampleSet, batch: int, device: torch.device,
-            amp: torch.dtype | None = None) -> torch.Tensor:
-    """Φ's reconstructions ``(N, 3, S, S)`` of a sample set (eval mode, batched)."""
-    was = phi.training
-    phi.eval()
-    out = []
-    for i in range(0, len(samples), batch):
-        idx = torch.arange(i, min(i + batch, len(samples)))
-        b = samples[idx]
-        with autocast(device, amp):
-            out.append(invert(phi, b["px"], b["desc"].to(device), b["valid"], samples.size).float().cpu())
-    phi.train(was)
-    return torch.cat(out) if out else torch.zeros(0, 3, samples.size, samples.size)
-
-
 # --------------------------------------------------------------------------- split hygiene
 def image_fingerprints(images: ImageSet) -> dict[str, str]:
-    return {hashlib.sha1(p.read_bytes()).hexdigest(): n for n, p in zip(images.names, images.paths)}
+    return dict(zip(images.content_hashes(), images.names))
 
 
 def check_disjoint(train: ImageSet, val: ImageSet, test: ImageSet) -> None:
@@ -166,6 +61,29 @@ def check_disjoint(train: ImageSet, val: ImageSet, test: ImageSet) -> None:
             ex = fp[b][next(iter(shared))]
             raise NinjaError(f"{len(shared)} image(s) appear in both the {a} and {b} sets (e.g. {ex!r}); "
                              f"attack splits must be disjoint")
+
+
+def provenance(descriptor: Descriptor, cfg: Config, train: ImageSet, val: ImageSet,
+               budget: InversionBudget) -> dict[str, Any]:
+    """What an attacker's weights depend on, stored in their metadata: the descriptor (and its
+    base weights), the preset, the content of its training and validation photos, its budget."""
+    return {"descriptor": descriptor.spec, "base_key": descriptor.base.key if descriptor.base is not None else "",
+            "preset": cfg.preset, "train_fingerprint": train.fingerprint(), "val_fingerprint": val.fingerprint(),
+            "arch": budget.arch, "widths": list(budget.widths), "steps": budget.steps}
+
+
+PROVENANCE_MUST_MATCH = ("descriptor", "base_key", "preset", "train_fingerprint", "val_fingerprint")
+
+
+def check_provenance(file: Path, have: dict[str, str], want: dict[str, Any]) -> None:
+    """Refuse to reuse an attacker trained on other descriptors, photos or settings."""
+    for key in PROVENANCE_MUST_MATCH:
+        w = want[key] if isinstance(want[key], str) else json.dumps(want[key])
+        h = have.get(key)
+        if h != w:
+            what = {"train_fingerprint": "training photos", "val_fingerprint": "validation photos"}.get(key, key)
+            raise NinjaError(f"{file} cannot be reused here: its {what} differ ({key} {h!r} there, {w!r} here). "
+                             f"Train the raw attacker with the same photos and preset, or drop --raw-attack")
 
 
 # --------------------------------------------------------------------------- database attacks
@@ -312,12 +230,12 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         tr = descriptor.samples(train_images, cfg, flips, cache_dir, skip_bad, "train")
         va = descriptor.samples(val_images, cfg, False, cache_dir, skip_bad, "val")
         te = descriptor.samples(test_images, cfg, False, cache_dir, skip_bad, "test")
-        phi, hist = train_inversion(tr, va, cfg, budget, out / "attacker", d, seed, "attack", resume,
-                                    {"descriptor": descriptor.spec, "arch": budget.arch})
+        prov = provenance(descriptor, cfg, train_images, val_images, budget)
+        phi, hist = train_inversion(tr, va, cfg, budget, out / "attacker", d, seed, "attack", resume, prov)
         meta.update(history=hist["history"], best_step=min((hist["best_epoch"] + 1) * budget.val_every, budget.steps),
-                    encoder_weights=hist["encoder_weights"], amp=hist["amp"])
+                    encoder_weights=hist["encoder_weights"], amp=hist["amp"], provenance=prov)
         if d.is_main:
-            save_weights(out / "attacker.safetensors", {"phi": phi}, {"descriptor": descriptor.spec})
+            save_weights(out / "attacker.safetensors", {"phi": phi}, prov)
         pred = predict(phi, te, budget.batch, dev, amp_dtype(cfg.runtime.amp, dev))
         columns = [(descriptor.label, pred)]
     else:
@@ -328,16 +246,16 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         # same seeded initial weights as a direct raw attack).
         torch.manual_seed(seed)
         phi_raw = build_inversion(budget.arch, 128, budget.widths, cfg.inversion.pretrained, cfg.inversion.weights)
+        prov = provenance(raw, cfg, train_images, val_images, budget)
         if raw_attack is not None:
-            meta_raw = load_weights(Path(raw_attack) / "attacker.safetensors", {"phi": phi_raw})
-            if meta_raw.get("descriptor") != raw.spec:
-                raise NinjaError(f"--raw-attack {raw_attack} attacked {meta_raw.get('descriptor')}, not {raw.spec}")
+            file = Path(raw_attack) / "attacker.safetensors"
+            check_provenance(file, load_weights(file, {"phi": phi_raw}), prov)
             phi_raw = to_channels_last(phi_raw.to(dev)).eval()
         else:
             tr = raw.samples(train_images, cfg, flips, cache_dir, skip_bad, "train")
             va = raw.samples(val_images, cfg, False, cache_dir, skip_bad, "val")
             phi_raw, _ = train_inversion(tr, va, cfg, budget, out / "raw_attacker", d, seed, "attack", resume,
-                                         {"descriptor": raw.spec, "arch": budget.arch}, phi=phi_raw)
+                                         prov, phi=phi_raw)
         db_base, db_ninja = _database(descriptor, train_images, cfg, cache_dir, skip_bad, flips)
         te_base = raw.samples(test_images, cfg, False, cache_dir, skip_bad, "test")
         true_base = te_base.desc[te_base.valid]
@@ -361,6 +279,9 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         meta["database_size"] = int(db_base.shape[0])
         meta["estimate_distance"] = {k: float((v - true_base).norm(dim=1).mean()) for k, v in est.items()}
         meta["ninjadesc_distance"] = float((private - true_base).norm(dim=1).mean())
+        # chance level: a random database entry for every query
+        pick = torch.randint(0, db_base.shape[0], (true_base.shape[0],), generator=make_generator(seed, "chance"))
+        meta["random_database_distance"] = float((db_base[pick] - true_base).norm(dim=1).mean())
         results_by = {}
         for key, e in est.items():
             s = SampleSet(te_base.images, te_base.px, torch.zeros_like(te_base.desc), te_base.valid,
@@ -381,7 +302,7 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
     metrics = {
         "descriptor": descriptor.spec, "mode": mode, "arch": meta.pop("arch", budget.arch),
         "widths": budget.widths, "preset": cfg.preset, "seed": seed, "steps": budget.steps,
-        "batch": budget.batch, "lr": budget.lr, "perceptual": cfg.recon.perceptual,
+        "batch": budget.batch, "lr": budget.lr, "lr_schedule": budget.schedule, "perceptual": cfg.recon.perceptual,
         "mae": summary["mae"], "ssim": summary["ssim"], "psnr": summary["psnr"],
         "psnr_inf_count": summary["psnr_inf_count"], "n_images": len(te), "n_train_images": len(train_images),
         "n_val_images": len(val_images), "mean_keypoints": te.mean_keypoints(),

@@ -241,6 +241,8 @@ def matching(seqs: list[HPSequence], descs: list[dict[str, torch.Tensor]]) -> di
 
 def retrieval(seqs: list[HPSequence], descs: list[dict[str, torch.Tensor]], max_distractors: int,
               n_queries: int, seed: int) -> dict:
+    if len(seqs) < 2:
+        raise NinjaError("retrieval needs at least two sequences (distractors come from other sequences)")
     g = make_generator(seed, "retrieval")
     # queries: ref patches with some texture (std > 10/255, as hpatches-benchmark filters)
     cands = [(si, i) for si, s in enumerate(seqs) for i in range(len(s))
@@ -273,13 +275,20 @@ def retrieval(seqs: list[HPSequence], descs: list[dict[str, torch.Tensor]], max_
 
 
 def evaluate_patch_tasks(seqs: list[HPSequence], describe, cfg: Config, seed: int) -> dict:
+    """The three tasks; a task the material cannot support is left out and its reason put under
+    ``skipped`` (e.g. retrieval on a single sequence, which has no distractors)."""
     descs = describe_hpatches(seqs, describe)
     n_pairs = max(100, min(cfg.eval.fpr95_pairs, 20 * sum(len(s) for s in seqs)))
-    out = {}
-    out.update(verification(seqs, descs, n_pairs, seed))
-    out.update(matching(seqs, descs))
     n_q = max(1, min(1000, sum(len(s) for s in seqs) // 4))
-    out.update(retrieval(seqs, descs, cfg.eval.retrieval_distractors, n_q, seed))
+    out: dict = {"skipped": {}}
+    tasks = {"verification": lambda: verification(seqs, descs, n_pairs, seed),
+             "matching": lambda: matching(seqs, descs),
+             "retrieval": lambda: retrieval(seqs, descs, cfg.eval.retrieval_distractors, n_q, seed)}
+    for name, task in tasks.items():
+        try:
+            out.update(task())
+        except NinjaError as e:
+            out["skipped"][name] = str(e)
     out["hpatches_patches"] = int(sum(len(s) for s in seqs))
     out["hpatches_sequences"] = len(seqs)
     return out

@@ -6,8 +6,11 @@ of matches whose reprojection error is at most t pixels (a pair without matches 
 is the mean over pairs, reported overall and for the ``i_`` and ``v_`` sequences separately (means
 over their pairs), for t = 1 … 10, with the mean keypoints per image and matches per pair.
 
-Keypoints are detected at the working resolution (longer side ≤ ``match_max_side``) and errors are
-measured there, with the homographies rescaled accordingly.
+Pixel convention: errors are measured in the sequence's **own (native) pixels**, as D2-Net does.
+Keypoints are detected and described at a working resolution (longer side ≤ ``match_max_side``,
+recorded in the result), then mapped back to native pixels (pixel centres at integers,
+``x = (x' + 0.5) / s − 0.5``) and compared with the unscaled ``H_1_k``; so "3 px" means three
+pixels of the original images whatever the working size.
 """
 
 from __future__ import annotations
@@ -36,9 +39,9 @@ def mutual_nn(d1: torch.Tensor, d2: torch.Tensor) -> torch.Tensor:
 
 
 def warp_points(xy: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
-    """Apply a 3×3 homography to ``(N, 2)`` points."""
+    """Apply a 3×3 homography to ``(N, 2)`` points (float64 result)."""
     h = torch.cat([xy.double(), torch.ones(xy.shape[0], 1, dtype=torch.float64)], dim=1) @ H.double().t()
-    return (h[:, :2] / h[:, 2:]).float()
+    return h[:, :2] / h[:, 2:]
 
 
 def pair_accuracy(xy1: torch.Tensor, xy2: torch.Tensor, matches: torch.Tensor, H: torch.Tensor,
@@ -46,7 +49,7 @@ def pair_accuracy(xy1: torch.Tensor, xy2: torch.Tensor, matches: torch.Tensor, H
     """Share of matches within each threshold (0 for every threshold when there is no match)."""
     if matches.shape[0] == 0:
         return [0.0 for _ in thresholds]
-    err = (warp_points(xy1[matches[:, 0]], H) - xy2[matches[:, 1]]).norm(dim=1)
+    err = (warp_points(xy1[matches[:, 0]], H) - xy2[matches[:, 1]].double()).norm(dim=1)
     return [float((err <= t).float().mean()) for t in thresholds]
 
 
@@ -55,15 +58,20 @@ def evaluate_mma(descriptor: Descriptor, sequences: list[Sequence], cfg: Config,
     thresholds = list(range(1, cfg.eval.mma_thresholds + 1))
     rows: list[dict[str, Any]] = []
     n_kp: list[int] = []
+    scales: list[float] = []
+
+    def native(name: str, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        kp, desc, s = features_for_image(descriptor, name, img, cfg, detector)
+        n_kp.append(len(kp))
+        scales.append(min(s))
+        return to_native(kp.xy, s), desc
+
     for seq in progress(sequences, desc=f"MMA {descriptor.label}", unit="seq"):
-        ref_name = f"{seq.name}/{seq.images[0].name}"
-        kp1, d1, s1 = features_for_image(descriptor, ref_name, seq.load(0), cfg, detector)
-        n_kp.append(len(kp1))
+        xy1, d1 = native(f"{seq.name}/{seq.images[0].name}", seq.load(0))
         for k in range(1, len(seq.images)):
-            kp2, d2, sk = features_for_image(descriptor, f"{seq.name}/{seq.images[k].name}", seq.load(k), cfg, detector)
-            n_kp.append(len(kp2))
+            xy2, d2 = native(f"{seq.name}/{seq.images[k].name}", seq.load(k))
             m = mutual_nn(d1, d2)
-            acc = pair_accuracy(kp1.xy, kp2.xy, m, seq.homography_scaled(k, s1, sk), thresholds)
+            acc = pair_accuracy(xy1, xy2, m, seq.H[k], thresholds)
             rows.append({"sequence": seq.name, "category": seq.category, "k": k + 1, "matches": int(m.shape[0]),
                          "accuracy": acc})
 
@@ -82,5 +90,16 @@ def evaluate_mma(descriptor: Descriptor, sequences: list[Sequence], cfg: Config,
         "n_pairs": len(rows),
         "n_pairs_i": sum(r["category"] == "i" for r in rows),
         "n_pairs_v": sum(r["category"] == "v" for r in rows),
+        "mma_pixels": "native",
+        "working_max_side": cfg.images.match_max_side,
+        "working_scale_range": [min(scales), max(scales)] if scales else None,
+        "per_sequence": {seq.name: {"mma": mean_curve(sel), "n_pairs": len(sel),
+                                    "mean_matches": float(np.mean([r["matches"] for r in sel]))}
+                         for seq in sequences if (sel := [r for r in rows if r["sequence"] == seq.name])},
         "pairs": rows,
     }
+
+
+def to_native(xy: torch.Tensor, scale: tuple[float, float]) -> torch.Tensor:
+    """Working-resolution pixels ``(N, 2)`` → native pixels of an image resized by ``(sx, sy)``."""
+    return (xy.double() + 0.5) / torch.tensor(scale, dtype=torch.float64) - 0.5

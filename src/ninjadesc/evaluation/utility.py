@@ -4,6 +4,16 @@ For each descriptor under test: homography matching (MMA at 1…10 px, overall /
 the HPatches patch tasks (verification / matching / retrieval mAP; on the real ``hpatches-release``
 patches when given, otherwise on patches generated from the sequences), and FPR95 on labelled
 pairs (PhotoTour test pairs when given, otherwise pairs cut from the sequences).
+
+FPR95 pairs cut from sequences: one positive per DoG frame of image 1 and its projection in
+image k, and one negative per positive — half of them from the same sequence at least 32 px from
+the anchor (hard, like PhotoTour's negatives from one scene), half from another sequence (all
+from the same sequence when there is only one). ``fpr95_same_sequence`` and
+``fpr95_other_sequence`` score each kind alone.
+
+Small inputs degrade, never crash: MMA needs only one image pair; a patch task or FPR95 that the
+material cannot support (too few frames, a single sequence for negatives) is reported as
+``null`` with the reason under ``skipped``, and a warning is logged.
 """
 
 from __future__ import annotations
@@ -15,7 +25,7 @@ from typing import Any
 
 from ninjadesc.config import Config
 from ninjadesc.data.pairs import labelled_from_pairs, phototour_test_pairs, sequence_pairs
-from ninjadesc.data.sequences import read_sequences
+from ninjadesc.data.sequences import read_sequence_roots
 from ninjadesc.evaluation.hpatches import evaluate_patch_tasks, generate_hpatches, read_hpatches
 from ninjadesc.evaluation.mma import evaluate_mma
 from ninjadesc.evaluation.patch_metrics import fpr95, pair_distances
@@ -31,12 +41,15 @@ SUMMARY_KEYS = ("verification_map", "matching_map", "retrieval_map", "fpr95")
 class UtilityData:
     """The evaluation data, built once and shared by every descriptor compared."""
 
-    def __init__(self, cfg: Config, sequences: str | Path, hpatches: str | Path | None = None,
+    def __init__(self, cfg: Config, sequences: str | Path | list[str | Path], hpatches: str | Path | None = None,
                  phototour: str | None = None, seed: int = 0):
         self.cfg = cfg
         self.seed = seed
-        self.sequences = read_sequences(sequences)
-        self.sequences_dir = str(sequences)
+        roots = [sequences] if isinstance(sequences, (str, Path)) else list(sequences)
+        if not roots:
+            raise NinjaError("no sequence folders given (--sequences DIR, repeatable)")
+        self.sequences = read_sequence_roots(roots)
+        self.sequences_dir = ", ".join(str(r) for r in roots)
         self._hp = None
         self._pairs = None
         self.hpatches = hpatches
@@ -64,8 +77,9 @@ class UtilityData:
                 self.pairs_source = f"phototour:{name} m50_100000_100000_0"
             else:
                 pp = sequence_pairs(self.sequences, self.cfg, self.cfg.eval.fpr95_pairs // 2, self.seed)
-                self._pairs = labelled_from_pairs(pp, self.seed)
-                self.pairs_source = "generated from the sequences"
+                self._pairs = labelled_from_pairs(pp, self.seed, same_share=0.5)
+                self.pairs_source = ("generated from the sequences; negatives half from the same sequence "
+                                     "(>= 32 px from the anchor), half from other sequences")
         return self._pairs
 
 
@@ -74,19 +88,53 @@ def evaluate_utility(d: Descriptor, data: UtilityData) -> dict[str, Any]:
     cfg = data.cfg
     m: dict[str, Any] = {"descriptor": d.spec, "label": d.label, "preset": cfg.preset}
     m.update(evaluate_mma(d, data.sequences, cfg))
-    if d.has_patches:
-        m.update(evaluate_patch_tasks(data.hp, d.describe_patches, cfg, data.seed))
-        m["hpatches_source"] = data.hp_source
-        lp = data.pairs
-        m["fpr95"] = fpr95(pair_distances(d.describe_patches(lp.x), d.describe_patches(lp.y)), lp.label)
-        m["fpr95_pairs"] = int(lp.label.numel())
-        m["fpr95_source"] = data.pairs_source
+    for k in PATCH_KEYS:
+        m[k] = None
+    skipped: dict[str, str] = {}
+    if not d.has_patches:
+        skipped["patch_tasks"] = skipped["fpr95"] = (f"{d.spec} holds descriptors at fixed keypoints only; patch "
+                                                     f"tasks and FPR95 need a descriptor network")
     else:
-        for k in ("verification_map", "matching_map", "retrieval_map", "retrieval_pool", "fpr95"):
-            m[k] = None
-        m["patch_tasks_skipped"] = f"{d.spec} holds descriptors at fixed keypoints only; patch tasks need a descriptor network"
+        try:
+            tasks = evaluate_patch_tasks(data.hp, d.describe_patches, cfg, data.seed)
+            skipped.update(tasks.pop("skipped"))
+            m.update(tasks)
+            m["hpatches_source"] = data.hp_source
+        except NinjaError as e:  # e.g. too few frames inside every image of a sequence
+            skipped["patch_tasks"] = str(e)
+        try:
+            m.update(_fpr95(d, data))
+        except NinjaError as e:
+            skipped["fpr95"] = str(e)
+    for what, why in skipped.items():
+        log.warning("utility of %s: %s skipped: %s", d.label, what, why)
+    m["skipped"] = skipped
     m["seconds"] = time.perf_counter() - t0
     return m
+
+
+PATCH_KEYS = ("verification_map", "matching_map", "retrieval_map", "retrieval_pool", "fpr95")
+
+
+def _fpr95(d: Descriptor, data: UtilityData) -> dict[str, Any]:
+    try:
+        lp = data.pairs
+    except NinjaError as e:
+        raise NinjaError(f"no FPR95 pairs: {e}") from e
+    if not lp.label.any() or lp.label.all():
+        raise NinjaError("FPR95 needs positive and negative pairs; these sequences give "
+                         f"{int(lp.label.sum())} positives and {int((~lp.label).sum())} negatives (one small "
+                         "sequence has no point far enough from another to pair as a negative)")
+    dist = pair_distances(d.describe_patches(lp.x), d.describe_patches(lp.y))
+    out: dict[str, Any] = {"fpr95": fpr95(dist, lp.label), "fpr95_pairs": int(lp.label.numel()),
+                           "fpr95_source": data.pairs_source}
+    if lp.negative_kind is not None:
+        for code, name in ((1, "same_sequence"), (2, "other_sequence")):
+            sel = lp.label | (lp.negative_kind == code)
+            n_neg = int((lp.negative_kind == code).sum())
+            out[f"fpr95_negatives_{name}"] = n_neg
+            out[f"fpr95_{name}"] = fpr95(dist[sel], lp.label[sel]) if n_neg else None
+    return out
 
 
 def table(rows: list[dict[str, Any]]) -> str:
@@ -109,7 +157,7 @@ def table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(cfg: Config, sequences: str | Path, descriptors: list[Descriptor], out: str | Path,
+def main(cfg: Config, sequences: str | Path | list[str | Path], descriptors: list[Descriptor], out: str | Path,
          hpatches: str | Path | None = None, phototour: str | None = None) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

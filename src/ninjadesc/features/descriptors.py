@@ -23,6 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ninjadesc.utils import NinjaError, file_sha1
+from ninjadesc.weights import load_state_dict_file
 
 DESCRIPTOR_DIM = 128
 
@@ -81,32 +82,6 @@ def base_info(name: str) -> BaseInfo:
     if name not in REGISTRY:
         raise NinjaError(f"unknown base descriptor {name!r}; choose one of {', '.join(BASE_NAMES)}")
     return REGISTRY[name]
-
-
-def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
-    """Read a weight file safely: safetensors, or torch files with ``weights_only=True``.
-
-    A ``{'state_dict': ...}`` (or ``{'model': ...}``) wrapper is unwrapped.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise NinjaError(f"weight file {path} does not exist")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        return load_file(str(path))
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # pickle errors, truncated files, foreign formats
-        raise NinjaError(f"cannot load weight file {path} safely ({type(e).__name__}: {e}); "
-                         f"expected a PyTorch state dict or a .safetensors file") from e
-    for key in ("state_dict", "model", "model_state_dict"):
-        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
-            obj = obj[key]
-            break
-    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
-        raise NinjaError(f"weight file {path} does not hold a state dict of tensors")
-    return {k.removeprefix("module."): v for k, v in obj.items()}
 
 
 class BaseDescriptor(nn.Module):

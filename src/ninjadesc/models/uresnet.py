@@ -17,6 +17,7 @@ import torch.nn.functional as F
 import torchvision
 
 from ninjadesc.utils import NinjaError
+from ninjadesc.weights import load_state_dict_file
 
 
 class ResBlock(nn.Module):
@@ -40,8 +41,6 @@ def resnet50_encoder(pretrained: bool, weights: str | Path | None) -> tuple[torc
     """
     net = torchvision.models.resnet50(weights=None)
     if weights is not None:
-        from ninjadesc.features.descriptors import load_state_dict_file
-
         sd = load_state_dict_file(weights)
         sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
         missing, unexpected = net.load_state_dict(sd, strict=False)

@@ -26,7 +26,7 @@ from ninjadesc.features.samples import default_cache_dir
 from ninjadesc.utils import NinjaError
 
 log = logging.getLogger("ninjadesc")
-PAIRS_CACHE_VERSION = 1
+PAIRS_CACHE_VERSION = 2  # 2: negatives drawn by labelled_from_pairs(same_share)
 
 
 @dataclass
@@ -53,9 +53,9 @@ def _images_key(images: ImageSet | None) -> str:
     if images is None:
         return ""
     h = hashlib.sha1()
-    for n, p in zip(images.names, images.paths):
+    for n, c in zip(images.names, images.content_hashes()):
         h.update(n.encode())
-        h.update(hashlib.sha1(p.read_bytes()).digest())
+        h.update(bytes.fromhex(c))
     return h.hexdigest()
 
 

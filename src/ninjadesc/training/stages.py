@@ -9,8 +9,11 @@
         mode, no gradient into its weights);
    (ii) Φ-step: ``L_recon(image batch; Θ′, Φ)`` with Θ′ — the just-updated Θ, in eval mode as it
         will be deployed — detached.
-   Two Adam optimisers; Θ is selected by validation FPR95. With λ = 0 the Θ-steps are exactly
-   stage-1 steps (the reconstruction term is skipped, not multiplied by zero).
+   Two Adam optimisers. The last epoch is kept (``joint_stage.select=last``; ``fpr95`` is the
+   paper's rule, which ignores privacy); every epoch logs both validation curves — FPR95 and the
+   co-trained adversary's SSIM, with L_util and L_recon — so the choice can be inspected. With
+   λ = 0 the Θ-steps are exactly stage-1 steps (the reconstruction term is skipped, not
+   multiplied by zero).
 """
 
 from __future__ import annotations
@@ -24,36 +27,52 @@ import torch.nn as nn
 
 from ninjadesc.config import Config
 from ninjadesc.engine import DistInfo, Stage, epoch_batches, run_stage, unwrap, wrap_ddp
-from ninjadesc.evaluation.attack import InversionBudget, predict, recon_loss_from_config, train_inversion
 from ninjadesc.evaluation.image_metrics import batch_metrics, summarise
 from ninjadesc.evaluation.patch_metrics import fpr95, pair_distances
 from ninjadesc.features.samples import SampleSet
 from ninjadesc.features.sparse import sparse_map
+from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
 from ninjadesc.losses import ReconstructionLoss, sos_loss
+from ninjadesc.models.inversion import build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors
-from ninjadesc.utils import amp_dtype, autocast, progress
+from ninjadesc.utils import NinjaError, amp_dtype, autocast, progress, stable_int
 
 log = logging.getLogger("ninjadesc")
 PAIR_STREAM = "pairs"  # the patch-pair order depends on (seed, epoch) only, in stage 1 and stage 3
 
 
 class MultiForward(nn.Module):
-    """Runs one network on several inputs in a single call, so DistributedDataParallel sees one
-    forward per step (anchors, positives and image descriptors go through Θ separately)."""
+    """Runs one network on several inputs as **one** concatenated batch and splits the output.
+
+    One forward per step is what DistributedDataParallel expects, and it keeps NinjaNet's
+    BatchNorm honest: every input of a step (anchors, positives, image keypoints) is normalised
+    with the same batch statistics, and the running statistics that eval mode (deployment) uses
+    are updated once per step from all of them — not three times, drifting toward whichever
+    batch came last."""
 
     def __init__(self, net: nn.Module):
         super().__init__()
         self.net = net
 
     def forward(self, *xs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return tuple(self.net(x) for x in xs)
+        out = self.net(torch.cat(xs))
+        return tuple(out.split([x.shape[0] for x in xs]))
 
 
 def validate_fpr95(ninja: NinjaNet, val: LabelledDescriptors) -> float:
     """FPR95 of NinjaDesc on labelled validation pairs (the evaluation module's single FPR95)."""
     x, y = ninja.encode(val.x), ninja.encode(val.y)
     return fpr95(pair_distances(x, y), val.label)
+
+
+def validate_util(ninja: NinjaNet, val: LabelledDescriptors, batch: int) -> float:
+    """Mean SOS loss of eval-mode NinjaDesc over the positive validation pairs, in batches of
+    ``batch`` (the training batch, so that its hardest-in-batch mining is comparable)."""
+    x, y = ninja.encode(val.x[val.label]), ninja.encode(val.y[val.label])
+    losses = [float(sos_loss(x[i:i + batch], y[i:i + batch])) for i in range(0, x.shape[0] - 1, batch)
+              if x[i:i + batch].shape[0] >= 2]
+    return sum(losses) / len(losses) if losses else float("nan")
 
 
 def joint_lr(cfg: Config) -> float:
@@ -182,6 +201,27 @@ def phi_step(ninja: NinjaNet, phi: nn.Module, phi_fwd: nn.Module, opt: torch.opt
     return float(r.detach())
 
 
+def _groups(it, k: int):
+    """Consecutive groups of ``k`` items of an iterator."""
+    group = []
+    for x in it:
+        group.append(x)
+        if len(group) == k:
+            yield group
+            group = []
+
+
+def reset_adversary(phi: nn.Module, opt: torch.optim.Optimizer, cfg: Config, seed: int, step: int) -> None:
+    """Re-initialise Φ from scratch (seeded by the step) and forget its optimiser state, so that Θ
+    keeps meeting a freshly trained adversary instead of adapting to one."""
+    with torch.random.fork_rng(devices=[]):  # the dropout RNG stream stays as it was
+        torch.manual_seed(stable_int(seed, "phi_reset", step) % (2**63))
+        fresh = build_inversion(cfg.inversion.arch, cfg.ninja.dim, cfg.inversion.widths, cfg.inversion.pretrained,
+                                cfg.inversion.weights)
+    unwrap(phi).load_state_dict(fresh.state_dict())
+    opt.state.clear()
+
+
 def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescriptors, val_pairs: LabelledDescriptors,
                 train: SampleSet, val: SampleSet, cfg: Config, folder: Path, d: DistInfo, resume: bool = False,
                 metadata: dict | None = None, recon: ReconstructionLoss | None = None) -> dict[str, Any]:
@@ -200,33 +240,46 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     recon = recon or recon_loss_from_config(cfg, dev)
     size = train.size
 
+    if jc.phi_steps < 1:
+        raise NinjaError(f"joint_stage.phi_steps must be at least 1, got {jc.phi_steps}")
+
     def train_epoch(epoch: int) -> dict[str, float]:
         tot = {"util": 0.0, "recon_theta": 0.0, "recon_phi": 0.0}
+        k = jc.phi_steps
         pair_batches = epoch_batches(len(pairs), jc.patch_batch, seed, PAIR_STREAM, epoch, d, jc.steps_per_epoch)
-        image_batches = epoch_batches(len(train), jc.image_batch, seed, "joint_images", epoch, d, jc.steps_per_epoch)
-        bar = progress(zip(pair_batches, image_batches), total=jc.steps_per_epoch,
+        image_batches = epoch_batches(len(train), jc.image_batch, seed, "joint_images", epoch, d,
+                                      jc.steps_per_epoch * k)
+        bar = progress(zip(pair_batches, _groups(image_batches, k)), total=jc.steps_per_epoch,
                        desc=f"stage 3 joint λ={lam:g} {epoch + 1}/{jc.epochs}", unit="step")
-        for pidx, iidx in bar:
-            batch = {k: v.to(dev) for k, v in train[iidx].items()}
-            t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev), batch,
-                           recon, size, amp)
-            r = phi_step(ninja, phi, phi_fwd, opt_phi, batch, recon, size, amp)
+        for i, (pidx, iidxs) in enumerate(bar):
+            step = epoch * jc.steps_per_epoch + i
+            if jc.phi_reset_every and step and step % jc.phi_reset_every == 0:
+                reset_adversary(phi, opt_phi, cfg, seed, step)
+            batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
+            t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
+                           batches[0], recon, size, amp)
+            r = sum(phi_step(ninja, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
             tot["util"] += t["util"]
             tot["recon_theta"] += t["recon_theta"]
             tot["recon_phi"] += r
             bar.set_postfix(util=f"{t['util']:.3f}", recon=f"{r:.3f}")
         ninja.train()
-        return {k: v / jc.steps_per_epoch for k, v in tot.items()}
+        return {key: v / jc.steps_per_epoch for key, v in tot.items()}
 
     def validate(epoch: int) -> dict[str, float]:
         f = validate_fpr95(ninja, val_pairs)
         pred = predict(phi, encoded_samples(ninja, val), cfg.attack.batch, dev, amp)
         m = summarise(batch_metrics(pred, val.images))
-        return {"score": f, "fpr95": f, "adversary_ssim": m["ssim"]}
+        r, _ = recon(pred.to(dev), val.images.to(dev))
+        u = validate_util(ninja, val_pairs, jc.patch_batch)
+        return {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": float(r),
+                "objective": u - lam * float(r)}
 
+    if jc.select not in ("last", "fpr95"):
+        raise NinjaError(f"unknown joint_stage.select {jc.select!r}; use last or fpr95")
     stage = Stage("stage3_joint", {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi},
                   jc.epochs, train_epoch, validate, higher_is_better=False, seed=seed,
-                  metadata={**(metadata or {}), "lambda": lam})
+                  metadata={**(metadata or {}), "lambda": lam}, keep="last" if jc.select == "last" else "best")
     result = run_stage(stage, folder, d, resume)
     unwrap(phi).eval()
     return result

@@ -28,7 +28,7 @@ import torch.nn as nn
 from ninjadesc.config import Config
 from ninjadesc.data.images import ImageSet
 from ninjadesc.engine import DistInfo, load_weights, save_weights
-from ninjadesc.evaluation.attack import recon_loss_from_config
+from ninjadesc.inverter import recon_loss_from_config
 from ninjadesc.features.descriptors import BaseDescriptor, build_base
 from ninjadesc.features.samples import SampleSet, prepare_samples
 from ninjadesc.losses import ReconstructionLoss
@@ -36,7 +36,7 @@ from ninjadesc.models.inversion import build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, utility_pairs
 from ninjadesc.training.stages import stage_inversion, stage_joint, stage_utility
-from ninjadesc.utils import environment, read_json, seed_everything, write_json
+from ninjadesc.utils import NinjaError, environment, read_json, seed_everything, write_json
 
 log = logging.getLogger("ninjadesc")
 
@@ -53,6 +53,7 @@ class TrainData:
     val: SampleSet
     recon: ReconstructionLoss
     seconds: float
+    fingerprints: dict[str, str]  # content digests of the training / validation photos
 
 
 def prepare(cfg: Config, train_images: ImageSet, val_images: ImageSet, d: DistInfo,
@@ -64,11 +65,14 @@ def prepare(cfg: Config, train_images: ImageSet, val_images: ImageSet, d: DistIn
     train = prepare_samples(train_images, base, cfg, cfg.images.flip, cache_dir, skip_bad, "train crops")
     val = prepare_samples(val_images, base, cfg, False, cache_dir, skip_bad, "val crops")
     recon = recon_loss_from_config(cfg, d.device)
-    return TrainData(cfg, base, pairs, val_pairs, train, val, recon, time.perf_counter() - t0)
+    fps = {"train_fingerprint": train_images.fingerprint(), "val_fingerprint": val_images.fingerprint()}
+    return TrainData(cfg, base, pairs, val_pairs, train, val, recon, time.perf_counter() - t0, fps)
 
 
 def _metadata(data: TrainData) -> dict[str, Any]:
-    return {"base": data.base.key, "preset": data.cfg.preset, "perceptual": data.cfg.recon.perceptual}
+    """Stored with every stage's weights; resuming or reusing stages refuses a mismatch."""
+    return {"base": data.base.key, "preset": data.cfg.preset, "perceptual": data.cfg.recon.perceptual,
+            **data.fingerprints}
 
 
 def train_stages_12(data: TrainData, folder: Path, d: DistInfo, resume: bool = False) -> tuple[NinjaNet, nn.Module, dict]:
@@ -88,14 +92,35 @@ def train_stages_12(data: TrainData, folder: Path, d: DistInfo, resume: bool = F
 
 
 def load_stages_12(data: TrainData, folder: Path) -> tuple[NinjaNet, nn.Module]:
-    """Θ and Φ as selected by stages 1 and 2 in ``folder``."""
+    """Θ and Φ as selected by stages 1 and 2 in ``folder`` (a run folder or a bench ``stages12``);
+    refuses stages trained on another base or preset."""
     cfg = data.cfg
+    folder = Path(folder)
+    files = [folder / "stage1_utility" / "best.safetensors", folder / "stage2_inversion" / "best.safetensors"]
+    if not all(f.is_file() for f in files):
+        raise NinjaError(f"{folder} holds no finished stages 1–2 (expected {files[0].relative_to(folder)} and "
+                         f"{files[1].relative_to(folder)})")
     ninja = NinjaNet.from_conf(cfg.ninja)
-    load_weights(Path(folder) / "stage1_utility" / "best.safetensors", {"ninjanet": ninja})
     phi = build_inversion(cfg.inversion.arch, cfg.ninja.dim, cfg.inversion.widths, cfg.inversion.pretrained,
                           cfg.inversion.weights)
-    load_weights(Path(folder) / "stage2_inversion" / "best.safetensors", {"phi": phi})
+    for f, mods in zip(files, ({"ninjanet": ninja}, {"phi": phi})):
+        meta = load_weights(f, mods)
+        for key, want in _metadata(data).items():
+            if key in meta and meta[key] != want:
+                raise NinjaError(f"{f} was trained with {key}={meta[key]}, this run uses {want}; train stages 1–2 "
+                                 f"for these settings or start stage 3 from a matching folder")
     return ninja, phi
+
+
+def stages_12_results(folder: Path) -> dict[str, Any]:
+    """The stage 1–2 results recorded in ``folder`` (bench ``stages12.json`` or a run's metrics.json)."""
+    folder = Path(folder)
+    for name in ("stages12.json", "metrics.json"):
+        if (folder / name).is_file():
+            m = read_json(folder / name)
+            m = m.get("stages", m)
+            return {k: v for k, v in m.items() if k in ("stage1_utility", "stage2_inversion")}
+    return {}
 
 
 def train_stage_3(data: TrainData, ninja: NinjaNet, phi: nn.Module, out: Path, d: DistInfo,
@@ -127,8 +152,7 @@ def main(cfg: Config, train_images: ImageSet, val_images: ImageSet, out: str | P
         ninja, phi, results = train_stages_12(data, out, d, resume)
     else:
         ninja, phi = load_stages_12(data, Path(stages_from))
-        prev = read_json(Path(stages_from) / "stages12.json") if (Path(stages_from) / "stages12.json").is_file() else {}
-        results = {k: v for k, v in prev.items() if k.startswith("stage")}
+        results = stages_12_results(Path(stages_from))
     results["stage3_joint"] = train_stage_3(data, ninja, phi, out, d, resume)
     metrics = {
         "base": cfg.base, "base_key": data.base.key, "lambda": cfg.joint_stage.lam, "preset": cfg.preset,
@@ -138,6 +162,8 @@ def main(cfg: Config, train_images: ImageSet, val_images: ImageSet, out: str | P
         "n_train_samples": len(data.train), "n_train_pairs": len(data.pairs), "n_val_pairs": int(data.val_pairs.label.numel()),
         "mean_keypoints": data.train.mean_keypoints(), "prepare_seconds": data.seconds,
         "stages": results, "final_val_fpr95": results["stage3_joint"]["best_score"],
+        "stage3_select": cfg.joint_stage.select, "stage3_selected_epoch": results["stage3_joint"]["best_epoch"],
+        "stages12_from": str(stages_from) if stages_from is not None else None,
         "wall_s": time.perf_counter() - t0, "world_size": d.world, "environment": environment(),
     }
     if d.is_main:
