@@ -13,6 +13,11 @@ no work)::
     OUT/<base>/lam_<λ>/attack/      a fresh attacker on that NinjaDesc, same budget as the raw one
     OUT/<base>/lam_<λ>/utility/     its utility
 
+Extra attacker seeds (``--seeds 0,1,2``) add sibling cells ``attack_seed<s>/`` to the headline
+cells — raw, keypoints only and the default λ (``joint_stage.lam``) — in the same folder; every
+other cell has one attacker (the config's seed). Per-image SSIMs are averaged over seeds, and each
+λ row carries paired bootstrap 95 % intervals over the test images (:mod:`ninjadesc.evaluation.stats`).
+
 Then ``results.json``, ``tradeoff.png``, ``reconstructions.png``, ``report.md`` and ``report.html``.
 """
 
@@ -24,11 +29,14 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ninjadesc.config import Config
 from ninjadesc.data.images import ImageSet
 from ninjadesc.engine import DistInfo
 from ninjadesc.evaluation.attack import load_attack, run_attack
 from ninjadesc.evaluation.spec import resolve
+from ninjadesc.evaluation.stats import mean_ci, paired_privacy, seed_mean
 from ninjadesc.evaluation.utility import UtilityData, evaluate_utility
 from ninjadesc.training.train import prepare, train_stage_3, train_stages_12
 from ninjadesc.utils import environment, read_json, write_json
@@ -43,13 +51,16 @@ def lam_name(lam: float) -> str:
 class Bench:
     def __init__(self, cfg: Config, images: dict[str, ImageSet], sequences: str | Path | list[str | Path], bases: list[str],
                  weights: dict[str, str], lams: list[float], out: Path, d: DistInfo,
-                 cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False):
+                 cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False,
+                 seeds: list[int] | None = None):
         self.cfg, self.images = cfg, images
         self.sequences = [Path(sequences)] if isinstance(sequences, (str, Path)) else [Path(p) for p in sequences]
         self.bases, self.weights, self.lams = bases, weights, lams
         self.out, self.d, self.cache_dir, self.command, self.skip_bad = Path(out), d, cache_dir, command, skip_bad
         self.did_work = False
         self._utility_data: UtilityData | None = None
+        base_seed = cfg.runtime.seed
+        self.seeds = [base_seed] + [s for s in (seeds or []) if s != base_seed]  # the config's seed first
 
     # ------------------------------------------------------------------ cells
     def _cell(self, folder: Path, what: str, fn) -> dict[str, Any]:
@@ -66,13 +77,20 @@ class Bench:
             self._utility_data = UtilityData(self.cfg, self.sequences, seed=self.cfg.runtime.seed)
         return self._utility_data
 
-    def attack(self, spec: str, weights: str | None, folder: Path, floor: float | None = None) -> dict[str, Any]:
+    def attack(self, spec: str, weights: str | None, folder: Path, floor: float | None = None,
+               seed: int | None = None) -> dict[str, Any]:
         def fn():
             desc = resolve(spec, weights)
             return run_attack(self.cfg, desc, self.images["train"], self.images["val"], self.images["test"], folder,
-                              self.d, cache_dir=self.cache_dir, resume=True, skip_bad=self.skip_bad, floor_ssim=floor)
+                              self.d, seed=seed, cache_dir=self.cache_dir, resume=True, skip_bad=self.skip_bad,
+                              floor_ssim=floor)
 
-        return self._cell(folder, f"attack {spec}", fn)
+        return self._cell(folder, f"attack {spec}" + (f" (seed {seed})" if seed is not None else ""), fn)
+
+    def attacks(self, spec: str, weights: str | None, cell: Path, seeds: list[int],
+                floor: float | None = None) -> list[dict[str, Any]]:
+        """One attack per seed: ``cell/attack`` for the config's seed, ``cell/attack_seed<s>`` for others."""
+        return [self.attack(spec, weights, cell / attack_folder(s, self.seeds[0]), floor, s) for s in seeds]
 
     def utility(self, spec: str, weights: str | None, folder: Path) -> dict[str, Any]:
         def fn():
@@ -131,29 +149,41 @@ class Bench:
     def run(self) -> dict[str, Any]:
         t0 = time.perf_counter()
         self.out.mkdir(parents=True, exist_ok=True)
-        mean = self.attack("mean-image", None, self.out / "mean-image" / "attack")
+        mean_folder = self.out / "mean-image" / "attack"
+        mean = self.attack("mean-image", None, mean_folder)
+        head_lam = self.cfg.joint_stage.lam
         per_base: dict[str, Any] = {}
         for base in self.bases:
             w = self.weights.get(base)
             root = self.out / base
-            self.attack(f"raw:{base}", w, root / "raw" / "attack")
+            self.attacks(f"raw:{base}", w, root / "raw", self.seeds)
             raw_u = self.utility(f"raw:{base}", w, root / "raw" / "utility")
-            kp_a = self.attack(f"kponly:{base}", w, root / "kponly" / "attack")
-            floor = max(kp_a["ssim"], mean["ssim"])
+            kp = self.attacks(f"kponly:{base}", w, root / "kponly", self.seeds)
+            floor = max(float(np.mean([a["ssim"] for a in kp])), mean["ssim"])
             train = self.train_lams(base)
             lam_rows = {}
             for lam in self.lams:
                 run = root / lam_name(lam)
-                a = self.attack(str(run), w, run / "attack", floor)
+                seeds = self.seeds if lam == head_lam else self.seeds[:1]
+                self.attacks(str(run), w, run, seeds, floor)
                 u = self.utility(str(run), w, run / "utility")
-                lam_rows[lam] = {"attack": a, "utility": u, "train": train[lam]}
-            # every attack of this base now knows the floor
-            for folder in [root / "raw" / "attack", root / "kponly" / "attack", self.out / "mean-image" / "attack"] + [
-                    root / lam_name(lam) / "attack" for lam in self.lams]:
-                _record_floor(folder, floor)
-            per_base[base] = {"raw": {"attack": load_attack(root / "raw" / "attack"), "utility": raw_u},
-                              "kponly": {"attack": load_attack(root / "kponly" / "attack")},
-                              "mean-image": {"attack": load_attack(self.out / "mean-image" / "attack")},
+                lam_rows[lam] = {"attack": seeds, "utility": u, "train": train[lam]}
+            # every attack of this base now knows the floor; read them back with it
+            cells = {"raw": (root / "raw", self.seeds), "kponly": (root / "kponly", self.seeds)}
+            cells.update({lam: (root / lam_name(lam), seeds) for lam, seeds in
+                          ((lam, r["attack"]) for lam, r in lam_rows.items())})
+            loaded = {}
+            for key, (cell, seeds) in cells.items():
+                folders = [cell / attack_folder(s, self.seeds[0]) for s in seeds]
+                for f in folders:
+                    _record_floor(f, floor)
+                loaded[key] = [load_attack(f) for f in folders]
+            _record_floor(mean_folder, floor)
+            for lam in self.lams:
+                lam_rows[lam]["attack"] = loaded[lam]
+            per_base[base] = {"raw": {"attack": loaded["raw"], "utility": raw_u},
+                              "kponly": {"attack": loaded["kponly"]},
+                              "mean-image": {"attack": [load_attack(mean_folder)]},
                               "lams": lam_rows, "floor_ssim": floor}
         from ninjadesc.report.bench_report import write_report
 
@@ -162,6 +192,10 @@ class Bench:
         if self.d.is_main:
             write_report(results, per_base, self)
         return results
+
+
+def attack_folder(seed: int, base_seed: int) -> str:
+    return "attack" if seed == base_seed else f"attack_seed{seed}"
 
 
 def _record_floor(folder: Path, floor: float) -> None:
@@ -199,16 +233,31 @@ def utility_row(u: dict[str, Any] | None, raw: dict[str, Any] | None) -> dict[st
     return row
 
 
-def attack_row(a: dict[str, Any]) -> dict[str, Any]:
-    return {k: a.get(k) for k in ("mae", "ssim", "psnr", "steps", "wall_s", "seed", "arch")}
+def attack_row(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """A cell's privacy figures over its attacker seeds: means of the seeds' means, the per-seed
+    SSIMs, the per-image SSIMs averaged over seeds and a bootstrap interval of their mean."""
+    first = runs[0]
+    row = {k: first.get(k) for k in ("steps", "arch", "lr_schedule")}
+    for k in ("mae", "ssim", "psnr"):
+        row[k] = float(np.mean([r[k] for r in runs]))
+    row["seeds"] = [r.get("seed") for r in runs]
+    row["ssim_per_seed"] = [r["ssim"] for r in runs]
+    row["wall_s"] = float(sum(r.get("wall_s") or 0 for r in runs))
+    row["converged"] = [(r.get("learning_curve") or {}).get("converged") for r in runs]
+    per_image = seed_mean([r["per_image"]["ssim"] for r in runs])
+    row["ssim_per_image"] = per_image.tolist()
+    row["ssim_ci"] = mean_ci(per_image)
+    return row
 
 
 def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
-    out: dict[str, Any] = {"preset": bench.cfg.preset, "seed": bench.cfg.runtime.seed, "bases": {},
+    out: dict[str, Any] = {"preset": bench.cfg.preset, "seed": bench.cfg.runtime.seed, "attack_seeds": bench.seeds,
+                           "headline_lambda": bench.cfg.joint_stage.lam, "bases": {},
                            "lams": bench.lams, "command": bench.command, "environment": environment(),
-                           "images": {k: len(v) for k, v in bench.images.items()}, "sequences": ", ".join(map(str, bench.sequences)),
-                           "config": bench.cfg.to_dict()}
+                           "images": {k: len(v) for k, v in bench.images.items()},
+                           "sequences": ", ".join(map(str, bench.sequences)), "config": bench.cfg.to_dict()}
     total = 0.0
+    mean_wall = 0.0
     for base, b in per_base.items():
         raw_u = b["raw"]["utility"]
         rows = {"raw": {**attack_row(b["raw"]["attack"]), **utility_row(raw_u, None)},
@@ -217,12 +266,17 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
             rows[lam_name(lam)] = {"lambda": lam, **attack_row(r["attack"]), **utility_row(r["utility"], raw_u),
                                    "train_wall_s": r["train"].get("wall_s"),
                                    "adversary_val_ssim": _selected(r["train"]["stages"]["stage3_joint"]).get(
-                                       "val_adversary_ssim")}
+                                       "val_adversary_ssim"),
+                                   "stage3_selected_epoch": r["train"].get("stage3_selected_epoch")}
         raw_ssim, floor = rows["raw"]["ssim"], b["floor_ssim"]
+        floors = [rows["kponly"]["ssim_per_image"], rows["mean-image"]["ssim_per_image"]]
         for lam in b["lams"]:
             r = rows[lam_name(lam)]
             gap = raw_ssim - floor
             r["gap_closed_pct"] = 100.0 * (raw_ssim - r["ssim"]) / gap if gap > 0 else None
+            ci = paired_privacy(rows["raw"]["ssim_per_image"], r["ssim_per_image"], floors, bench.cfg.runtime.seed)
+            r["ssim_diff_vs_raw"] = ci["diff"]
+            r["gap_closed_ci_pct"] = [100.0 * v for v in ci["gap_closed"]["ci"]] if gap > 0 else None
         # compute: attacks, utility evaluations, stages 1–2 once, stage 3 per λ (the mean image is shared)
         walls = [v.get("wall_s") or 0 for k, v in rows.items() if k != "mean-image"]
         walls += [v.get("train_wall_s") or 0 for v in rows.values()]
@@ -234,5 +288,5 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
         out["bases"][base] = {"rows": rows, "floor_ssim": floor, "floor_from": "kponly" if rows["kponly"]["ssim"] >=
                               rows["mean-image"]["ssim"] else "mean-image", "compute_s": sum(walls)}
         mean_wall = rows["mean-image"].get("wall_s") or 0
-    out["compute_s"] = total + (mean_wall if per_base else 0)
+    out["compute_s"] = total + mean_wall
     return out

@@ -317,10 +317,12 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
 @click.option("--bases", default="sift,hardtfeat", show_default=True, help="comma-separated base descriptors")
 @click.option("--weights", "weights", multiple=True, metavar="NAME=FILE", help="weight file of a base (repeatable)")
 @click.option("--lams", default="0.1,1.0,2.5", show_default=True, help="comma-separated λ values")
+@click.option("--seeds", default=None, help="attacker seeds for the headline cells (raw, keypoints only, the default "
+              "λ), e.g. 0,1,2; extra seeds add cells to the same folder")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @config_options()
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
-          out, cache, cfg: Config) -> None:
+          seeds, out, cache, cfg: Config) -> None:
     """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
     from ninjadesc.bench import Bench
 
@@ -335,8 +337,9 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
     base_list = [b.strip() for b in bases.split(",") if b.strip()]
     lam_list = [float(x) for x in lams.split(",") if x.strip()]
     d = _dist_device(cfg)
+    seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
-              skip_bad_images)
+              skip_bad_images, seed_list)
     b.run()
     if d.is_main:
         click.echo((Path(out) / "report.md").read_text().split("## Trade-off")[0])

@@ -233,7 +233,10 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         prov = provenance(descriptor, cfg, train_images, val_images, budget)
         phi, hist = train_inversion(tr, va, cfg, budget, out / "attacker", d, seed, "attack", resume, prov)
         meta.update(history=hist["history"], best_step=min((hist["best_epoch"] + 1) * budget.val_every, budget.steps),
-                    encoder_weights=hist["encoder_weights"], amp=hist["amp"], provenance=prov)
+                    encoder_weights=hist["encoder_weights"], amp=hist["amp"], provenance=prov,
+                    learning_curve=learning_curve(hist["history"], budget))
+        if d.is_main:
+            curve_figure(meta["learning_curve"], out / "learning_curve.png", descriptor.label)
         if d.is_main:
             save_weights(out / "attacker.safetensors", {"phi": phi}, prov)
         pred = predict(phi, te, budget.batch, dev, amp_dtype(cfg.runtime.amp, dev))
@@ -314,6 +317,31 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
                 cfg.attack.n_figure)
         write_json(out / "metrics.json", metrics)
     return metrics
+
+
+CONVERGED_GAIN = 0.005  # val SSIM gained over the last quarter of the steps below this: converged
+
+
+def learning_curve(history: list[dict], budget: InversionBudget) -> dict[str, Any]:
+    """Validation SSIM against step, and whether the attacker has converged: it gained less than
+    ``CONVERGED_GAIN`` SSIM over the last quarter of its steps (best value up to each point)."""
+    steps = [min((h["epoch"] + 1) * budget.val_every, budget.steps) for h in history]
+    ssim = [h["val_ssim"] for h in history]
+    best = [max(ssim[:i + 1]) for i in range(len(ssim))]
+    cut = 0.75 * budget.steps
+    before = [b for s, b in zip(steps, best) if s <= cut]
+    gain = best[-1] - before[-1] if before and len(before) < len(best) else None
+    return {"steps": steps, "val_ssim": ssim, "last_quarter_gain": gain,
+            "converged": gain is not None and gain < CONVERGED_GAIN, "rule": f"gain < {CONVERGED_GAIN} over the last "
+            f"quarter of the steps"}
+
+
+def curve_figure(curve: dict[str, Any], path: Path, label: str) -> None:
+    from ninjadesc.report.figures import line_plot
+
+    state = "converged" if curve["converged"] else "not converged"
+    line_plot({label: (curve["steps"], curve["val_ssim"])}, path, "step", "validation SSIM",
+              f"attacker learning curve ({state})")
 
 
 def load_attack(folder: Path) -> dict[str, Any]:

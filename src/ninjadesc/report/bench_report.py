@@ -22,36 +22,46 @@ def _f(v: Any, fmt: str = "{:.3f}") -> str:
     return "–" if v is None else fmt.format(v)
 
 
+def _ci(v: list[float] | None, fmt: str = "{:.3f}") -> str:
+    return "–" if not v else "[" + ", ".join(fmt.format(x) for x in v) + "]"
+
+
 def privacy_table(results: dict[str, Any]) -> list[list[str]]:
-    head = ["base", "descriptor", "MAE ↓", "SSIM ↓", "PSNR ↓", "share of the raw→floor SSIM gap closed"]
+    head = ["base", "descriptor", "seeds", "MAE ↓", "SSIM ↓", "SSIM 95 % CI", "PSNR ↓",
+            "share of the raw→floor SSIM gap closed [95 % CI]"]
     rows = [head]
     for base, b in results["bases"].items():
         r = b["rows"]
-        order = ["raw"] + [k for k in r if k.startswith("lam_")] + ["kponly", "mean-image"]
+        order = ["raw"] + sorted((k for k in r if k.startswith("lam_")), key=lambda k: r[k]["lambda"]) + [
+            "kponly", "mean-image"]
         for k in order:
             x = r[k]
             label = {"raw": f"raw {base}", "kponly": "keypoints only", "mean-image": "mean image"}.get(
                 k, f"NinjaDesc λ={x.get('lambda')}")
-            gap = _f(x.get("gap_closed_pct"), "{:.0f} %") if k.startswith("lam_") else ""
-            rows.append([base, label, _f(x["mae"], "{:.4f}"), _f(x["ssim"]), _f(x["psnr"], "{:.2f}"), gap])
+            gap = (f"{_f(x.get('gap_closed_pct'), '{:.0f}')} % {_ci(x.get('gap_closed_ci_pct'), '{:.0f}')}"
+                   if k.startswith("lam_") else "")
+            seeds = "–" if k == "mean-image" else str(len(x.get("seeds") or []))
+            rows.append([base, label, seeds, _f(x["mae"], "{:.4f}"), _f(x["ssim"]), _ci(x.get("ssim_ci")),
+                         _f(x["psnr"], "{:.2f}"), gap])
     return rows
 
 
 def utility_table(results: dict[str, Any]) -> list[list[str]]:
-    head = ["base", "descriptor", "verif. mAP", "match. mAP", "retr. mAP", "mean mAP", "Δ mean vs raw",
-            "MMA@1", "MMA@3", "MMA@5", "Δ MMA@3", "FPR95"]
+    head = ["base", "descriptor", "MMA@1", "MMA@3", "MMA@5", "Δ MMA@3", "verif. mAP", "match. mAP", "retr. mAP",
+            "mean mAP", "Δ mean mAP", "FPR95 %"]
     rows = [head]
     for base, b in results["bases"].items():
-        for k, x in b["rows"].items():
-            if k not in ("raw",) and not k.startswith("lam_"):
-                continue
+        r = b["rows"]
+        for k in ["raw"] + sorted((k for k in r if k.startswith("lam_")), key=lambda k: r[k]["lambda"]):
+            x = r[k]
             label = f"raw {base}" if k == "raw" else f"NinjaDesc λ={x['lambda']}"
             pct = "{:.1f}"
-            rows.append([base, label, *(_f(100 * x[m] if x.get(m) is not None else None, pct) for m in
-                                        ("verification_map", "matching_map", "retrieval_map", "mean_map")),
-                         _f(x.get("mean_map_change_pct"), "{:+.1f} %"),
+            rows.append([base, label,
                          *(_f(100 * x[m] if x.get(m) is not None else None, pct) for m in ("mma@1", "mma@3", "mma@5")),
                          _f(x.get("mma@3_change_pct"), "{:+.1f} %"),
+                         *(_f(100 * x[m] if x.get(m) is not None else None, pct) for m in
+                           ("verification_map", "matching_map", "retrieval_map", "mean_map")),
+                         _f(x.get("mean_map_change_pct"), "{:+.1f} %"),
                          _f(100 * x["fpr95"] if x.get("fpr95") is not None else None, "{:.2f}")])
     return rows
 
@@ -63,27 +73,41 @@ def markdown_table(rows: list[list[str]]) -> str:
 
 
 def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
-    """Paper Fig. 7b: x = privacy (1 − SSIM of a fresh attacker), y = utility change vs raw (%)."""
-    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    """Left: the frontier — attacker SSIM (95 % CI) against whole-image MMA@3 relative to raw, with
+    the descriptor-free floor. Right: SSIM against λ (symmetric-log axis, so λ = 0 shows)."""
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9.6, 3.8))
     for i, (base, b) in enumerate(results["bases"].items()):
         color = f"C{i}"
         r = b["rows"]
-        lams = sorted((x["lambda"], x) for k, x in r.items()
-                      if k.startswith("lam_") and x.get("mean_map_change_pct") is not None)
-        xs = [1 - r["raw"]["ssim"]] + [1 - x["ssim"] for _, x in lams]
-        ys = [0.0] + [x["mean_map_change_pct"] for _, x in lams]
-        ax.plot(xs, ys, "-o", color=color, ms=4, label=base)
-        ax.annotate("raw", (xs[0], ys[0]), textcoords="offset points", xytext=(4, 4), fontsize=7, color=color)
-        for (lam, _), x, y in zip(lams, xs[1:], ys[1:]):
-            ax.annotate(f"λ={lam:g}", (x, y), textcoords="offset points", xytext=(4, -9), fontsize=7, color=color)
-        ax.axvline(1 - b["floor_ssim"], color=color, ls="--", lw=1, alpha=0.7)
-        ax.annotate(f"floor ({b['floor_from']})", (1 - b["floor_ssim"], ax.get_ylim()[0]), rotation=90, fontsize=6,
-                    color=color, xytext=(2, 4), textcoords="offset points")
-    ax.set_xlabel("privacy: 1 − SSIM of a fresh attacker")
-    ax.set_ylabel("utility change vs raw (mean mAP, %)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("privacy–utility trade-off", fontsize=9)
+        lams = sorted((x["lambda"], x) for k, x in r.items() if k.startswith("lam_"))
+        raw = r["raw"]
+        pts = [("raw", raw, 100.0)] + [(f"λ={lam:g}", x, 100.0 + (x.get("mma@3_change_pct") or 0.0))
+                                        for lam, x in lams if x.get("mma@3_change_pct") is not None]
+        xs = [p[2] for p in pts]
+        ys = [p[1]["ssim"] for p in pts]
+        err = [[y - p[1]["ssim_ci"][0] for p, y in zip(pts, ys)], [p[1]["ssim_ci"][1] - y for p, y in zip(pts, ys)]]
+        ax.errorbar(xs, ys, yerr=err, fmt="-o", ms=4, color=color, capsize=2, label=base)
+        for (name, _, _), x, y in zip(pts, xs, ys):
+            ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7, color=color)
+        for a in (ax, bx):
+            a.axhline(b["floor_ssim"], color=color, ls="--", lw=1, alpha=0.7)
+        ax.annotate(f"floor ({b['floor_from']})", (ax.get_xlim()[0], b["floor_ssim"]), fontsize=6, color=color,
+                    xytext=(2, 2), textcoords="offset points")
+        lx = [lam for lam, _ in lams]
+        ly = [x["ssim"] for _, x in lams]
+        lerr = [[y - x["ssim_ci"][0] for (_, x), y in zip(lams, ly)], [x["ssim_ci"][1] - y for (_, x), y in zip(lams, ly)]]
+        bx.errorbar(lx, ly, yerr=lerr, fmt="-o", ms=4, color=color, capsize=2, label=base)
+        bx.axhline(raw["ssim"], color=color, ls=":", lw=1, alpha=0.7)
+    ax.set_xlabel("utility: whole-image MMA@3, % of raw")
+    ax.set_ylabel("privacy: attacker SSIM ↓ (95 % CI)")
+    ax.set_title("privacy–utility frontier", fontsize=9)
+    bx.set_xscale("symlog", linthresh=0.1)
+    bx.set_xlabel("λ")
+    bx.set_ylabel("attacker SSIM ↓")
+    bx.set_title("SSIM against λ (dotted: raw, dashed: floor)", fontsize=9)
+    for a in (ax, bx):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -126,6 +150,13 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
             f"{results['images']['val']} / {results['images']['test']} train / val / test photos, sequences "
             f"`{results['sequences']}`. Machine: {env['cpu']} ({env['cpu_count']} cores), torch {env['torch']}, "
             f"kornia {env['kornia']}. Compute: {results['compute_s'] / 3600:.2f} h in total. Report written {when}.")
+    a = results["config"]["attack"]
+    budget = (f"Attackers: {a['arch']} widths {a['widths']}, {a['steps']} steps at batch {a['batch']}, Adam lr "
+              f"{a['lr']:g} ({a['lr_schedule']} schedule), every one trained from scratch with the same budget; seeds "
+              f"{results['attack_seeds']} for raw, keypoints only and the default λ = {results['headline_lambda']:g}, "
+              f"seed {results['seed']} elsewhere. Intervals: paired bootstrap over the test photos (10,000 "
+              f"resamples, per-image SSIM averaged over seeds).")
+    head = head + " " + budget
     pt, ut = privacy_table(results), utility_table(results)
     floors = "; ".join(f"{b}: {x['floor_ssim']:.3f} ({x['floor_from']})" for b, x in results["bases"].items())
     md = [
@@ -133,9 +164,10 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
         "## Privacy (fresh attacker trained from scratch on each descriptor; test photos)", "",
         markdown_table(pt), f"Descriptor-free floor SSIM (the better of keypoints-only and the mean image): {floors}.", "",
         "## Utility", "", markdown_table(ut),
-        "mAPs are the HPatches verification / matching / retrieval tasks on patches generated from the sequences; "
-        "MMA is homography matching (D2-Net protocol, mutual nearest neighbours); FPR95 on pairs cut from the "
-        "sequences.", "",
+        "MMA is whole-image homography matching (D2-Net protocol, mutual nearest neighbours; errors in the "
+        "sequences' native pixels); mAPs are the HPatches verification / matching / retrieval tasks on patches "
+        "generated from the sequences; FPR95 on pairs cut from the sequences (negatives half from the same "
+        "sequence, half from others).", "",
         "## Trade-off", "", "![trade-off](tradeoff.png)", "", "## Reconstructions", "",
         "![reconstructions](reconstructions.png)", "",
         "<details><summary>config</summary>", "", "```yaml", yaml.safe_dump(results["config"], sort_keys=False).strip(),

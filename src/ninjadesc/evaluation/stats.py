@@ -1,0 +1,78 @@
+"""Confidence intervals for privacy results: paired bootstrap over test images (scipy.stats).
+
+Every attack scores the same test images, so differences are paired per image. For a descriptor
+under test against the raw base and the descriptor-free floor:
+
+- ``diff``: mean over images of SSIM(descriptor) − SSIM(raw) (negative = more private);
+- ``gap_closed``: (mean SSIM(raw) − mean SSIM(descriptor)) / (mean SSIM(raw) − floor), where the
+  floor is the larger of the keypoint-only and mean-image means, recomputed in every resample.
+
+Per-image values of several attacker seeds are averaged first (the seeds' mean attacker), so the
+interval is over images. Percentile intervals from ``scipy.stats.bootstrap`` with a seeded RNG.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+from scipy import stats
+
+N_RESAMPLES = 10_000
+LEVEL = 0.95
+
+
+def seed_mean(per_seed: Sequence[Sequence[float]]) -> np.ndarray:
+    """Per-image mean over attacker seeds: ``per_seed[s][i]`` → ``(n_images,)``."""
+    a = np.asarray(per_seed, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] == 0:
+        raise ValueError("expected per-seed lists of per-image values")
+    return a.mean(axis=0)
+
+
+def _ci(samples: tuple[np.ndarray, ...], statistic, seed: int) -> tuple[float, float]:
+    if len(samples[0]) < 2 or all(np.ptp(s) == 0 for s in samples):  # nothing to resample
+        v = float(statistic(*samples))
+        return v, v
+    res = stats.bootstrap(samples, statistic, paired=True, vectorized=True, n_resamples=N_RESAMPLES,
+                          confidence_level=LEVEL, method="percentile", rng=np.random.default_rng(seed))
+    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+
+
+def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence[Sequence[float]],
+                   seed: int = 0) -> dict[str, Any]:
+    """Means and 95 % CIs of ``diff`` and ``gap_closed`` (see module docstring).
+
+    raw, desc: per-image SSIM ``(n,)`` of the same test images; floors: per-image SSIM of each
+    descriptor-free attack (keypoints only, mean image), each ``(n,)``.
+    """
+    r, x = np.asarray(raw, np.float64), np.asarray(desc, np.float64)
+    fl = [np.asarray(f, np.float64) for f in floors]
+    if not (r.shape == x.shape and all(f.shape == r.shape for f in fl)) or r.ndim != 1:
+        raise ValueError("raw, descriptor and floor SSIMs must be per-image lists of the same images")
+
+    def diff(r_, x_, *f_, axis=-1):
+        return np.mean(x_, axis=axis) - np.mean(r_, axis=axis)
+
+    def gap(r_, x_, *f_, axis=-1):
+        floor = np.max(np.stack([np.mean(f, axis=axis) for f in f_]), axis=0)
+        return (np.mean(r_, axis=axis) - np.mean(x_, axis=axis)) / (np.mean(r_, axis=axis) - floor)
+
+    samples = (r, x, *fl)
+    out = {"n_images": int(r.size), "level": LEVEL, "resamples": N_RESAMPLES}
+    for name, fn in (("diff", diff), ("gap_closed", gap)):
+        lo, hi = _ci(samples, fn, seed)
+        out[name] = {"mean": float(fn(*samples)), "ci": [lo, hi]}
+    return out
+
+
+def mean_ci(values: Sequence[float], seed: int = 0) -> list[float]:
+    """95 % percentile-bootstrap interval of the mean of per-image values."""
+    v = np.asarray(values, np.float64)
+    if v.ndim != 1 or v.size == 0:
+        raise ValueError("expected a non-empty list of per-image values")
+
+    def mean(x, axis=-1):
+        return np.mean(x, axis=axis)
+
+    return list(_ci((v,), mean, seed))

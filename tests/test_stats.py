@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+
+from ninjadesc.evaluation.stats import paired_privacy, seed_mean
+
+
+def _numpy_bootstrap(raw, desc, floors, n=4000, seed=1):
+    """An independent percentile bootstrap: resample image indices, recompute both statistics."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, raw.size, (n, raw.size))
+    r, x = raw[idx].mean(1), desc[idx].mean(1)
+    fl = np.max([f[idx].mean(1) for f in floors], axis=0)
+    return np.percentile(x - r, [2.5, 97.5]), np.percentile((r - x) / (r - fl), [2.5, 97.5])
+
+
+def test_paired_bootstrap_agrees_with_an_independent_resampling():
+    rng = np.random.default_rng(0)
+    n = 150
+    raw = 0.47 + 0.1 * rng.standard_normal(n)
+    desc = raw - 0.1 + 0.03 * rng.standard_normal(n)
+    kp, mean_img = 0.25 + 0.08 * rng.standard_normal(n), 0.26 + 0.08 * rng.standard_normal(n)
+    out = paired_privacy(raw, desc, [kp, mean_img])
+    floor = max(kp.mean(), mean_img.mean())
+    assert out["diff"]["mean"] == pytest.approx(desc.mean() - raw.mean())
+    assert out["gap_closed"]["mean"] == pytest.approx((raw.mean() - desc.mean()) / (raw.mean() - floor))
+    ci_diff, ci_gap = _numpy_bootstrap(raw, desc, [kp, mean_img])
+    assert out["diff"]["ci"] == pytest.approx(list(ci_diff), abs=0.002)
+    assert out["gap_closed"]["ci"] == pytest.approx(list(ci_gap), abs=0.01)
+    # pairing matters: the per-image noise shared by raw and desc cancels in the difference
+    assert out["diff"]["ci"][1] - out["diff"]["ci"][0] < 0.02
+
+
+def test_constant_values_give_a_point_interval_and_seed_means_average():
+    raw, desc, fl = np.full(5, 0.5), np.full(5, 0.4), np.full(5, 0.3)
+    out = paired_privacy(raw, desc, [fl])
+    assert out["diff"]["ci"] == pytest.approx([-0.1, -0.1]) and out["gap_closed"]["ci"] == pytest.approx([0.5, 0.5])
+    assert seed_mean([[0.2, 0.4], [0.4, 0.6]]).tolist() == pytest.approx([0.3, 0.5])
+    with pytest.raises(ValueError):
+        paired_privacy(raw, desc[:3], [fl])
