@@ -245,3 +245,18 @@ def test_feature_file_with_wrong_descriptor_size(splits, tiny_cfg, tmp_path):
     write_features(tmp_path / "f64.h5", feats, {})
     with pytest.raises(NinjaError, match="64-D"):
         resolve(f"file:{tmp_path / 'f64.h5'}").samples(splits["test"], tiny_cfg)
+
+
+def test_cosine_schedule_and_the_convergence_rule():
+    from ninjadesc.evaluation.attack import learning_curve
+    from ninjadesc.inverter import LR_FLOOR, InversionBudget
+
+    b = InversionBudget("unet", [8], 1e-3, 4, 1000, 250, "cosine")
+    assert b.lr_at(0) == pytest.approx(1e-3) and b.lr_at(500) == pytest.approx(1e-3 * (LR_FLOOR + (1 - LR_FLOOR) / 2))
+    assert b.lr_at(1000) == pytest.approx(1e-3 * LR_FLOOR)
+    assert InversionBudget("unet", [8], 1e-3, 4, 1000, 250).lr_at(999) == 1e-3
+    hist = [{"epoch": e, "val_ssim": v} for e, v in enumerate([0.30, 0.40, 0.45, 0.452])]
+    c = learning_curve(hist, b)
+    assert c["steps"] == [250, 500, 750, 1000] and c["converged"] and c["last_quarter_gain"] == pytest.approx(0.002)
+    hist[-1]["val_ssim"] = 0.47
+    assert not learning_curve(hist, b)["converged"]

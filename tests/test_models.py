@@ -106,3 +106,13 @@ def test_ninjadesc_does_not_contract_under_the_sos_loss():
     d = torch.cdist(y, y)
     assert float(d[~torch.eye(256, dtype=torch.bool)].median()) > 0.8
     assert count_parameters(net) == 264_064 and len(list(net.norm.parameters())) == 0
+
+
+def test_residual_ninjanet_starts_at_the_identity():
+    torch.manual_seed(0)
+    net = NinjaNet(residual=True).eval()
+    x = torch.nn.functional.normalize(torch.randn(20, 128), dim=1)
+    assert torch.allclose(net(x), x, atol=1e-6)
+    assert count_parameters(net) == 264_064 + 1  # the gate
+    net.gate.data.fill_(1.0)
+    assert not torch.allclose(net(x), x, atol=1e-3)

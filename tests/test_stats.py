@@ -30,10 +30,16 @@ def test_paired_bootstrap_agrees_with_an_independent_resampling():
     assert out["diff"]["ci"][1] - out["diff"]["ci"][0] < 0.02
 
 
-def test_constant_values_give_a_point_interval_and_seed_means_average():
-    raw, desc, fl = np.full(5, 0.5), np.full(5, 0.4), np.full(5, 0.3)
-    out = paired_privacy(raw, desc, [fl])
-    assert out["diff"]["ci"] == pytest.approx([-0.1, -0.1]) and out["gap_closed"]["ci"] == pytest.approx([0.5, 0.5])
+def test_identical_descriptors_give_a_zero_width_difference_and_seed_means_average():
+    rng = np.random.default_rng(0)
+    raw = 0.4 + 0.1 * rng.random(30)
+    # the same per-image values: every paired resample differs by exactly 0 (through the bootstrap)
+    out = paired_privacy(raw, raw.copy(), [raw - 0.2])
+    assert out["diff"]["ci"] == pytest.approx([0.0, 0.0], abs=1e-12)
+    assert out["gap_closed"]["ci"] == pytest.approx([0.0, 0.0], abs=1e-9)
+    # raw at the floor: the share of the gap is undefined, not inf
+    flat = paired_privacy(raw, raw - 0.1, [raw + 0.01])
+    assert flat["gap_closed"] == {"mean": None, "ci": None} and flat["diff"]["ci"] is not None
     assert seed_mean([[0.2, 0.4], [0.4, 0.6]]).tolist() == pytest.approx([0.3, 0.5])
     with pytest.raises(ValueError):
-        paired_privacy(raw, desc[:3], [fl])
+        paired_privacy(raw, raw[:3], [raw])

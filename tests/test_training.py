@@ -102,37 +102,38 @@ def test_theta_steps_at_large_lambda_raise_the_reconstruction_loss(data):
             theta_step(n, MultiForward(n), phi, opt, lam, a, p, batch, ReconstructionLoss(None), cfg.images.size)
         after[lam] = _recon_now(n, phi, batch, cfg.images.size)
     assert after[100.0] > before + 0.002, (before, after)
-    assert after[-100.0] < before - 0.001, (before, after)
+    assert after[-100.0] < before and after[100.0] - after[-100.0] > 0.005, (before, after)
 
 
-def test_one_concatenated_forward_per_step_for_batchnorm_statistics(data):
-    """Eval-mode NinjaNet must not depend on which of a step's batches came last: anchors,
-    positives and image keypoints go through Θ as one batch, and the running statistics are
-    updated once per step, from all of them."""
+def test_batchnorm_statistics_come_from_the_pairs_once_per_step(data):
+    """Eval-mode NinjaNet must not depend on which of a step's batches came last, nor on the image
+    batch of a Θ-step: anchors, positives and image keypoints go through Θ as one batch, normalised
+    with the pairs' statistics, and the running statistics are updated once per step, from the
+    pairs only — exactly as a stage-1 step would."""
     cfg = data.cfg
-    torch.manual_seed(0)
-    ninja = NinjaNet.from_conf(cfg.ninja)
-    batch = data.train[torch.arange(4)]
     a, p = data.pairs.a[:64], data.pairs.p[:64]
-    seen = []
-    hook = ninja.pre[2].register_forward_hook(lambda m, inp, out: seen.append(inp[0].shape[0]))
-    opt = torch.optim.SGD(ninja.parameters(), lr=0.0)  # no weight change: only the statistics move
-    theta_step(ninja, MultiForward(ninja), build_inversion("unet", 128, cfg.inversion.widths), opt, 1.0, a, p, batch,
-               ReconstructionLoss(None), cfg.images.size)
-    hook.remove()
-    assert seen == [64 + 64 + int(batch["valid"].sum())]
-    assert int(ninja.pre[2].num_batches_tracked) == 1 and int(ninja.norm.num_batches_tracked) == 1
-    # the order of the inputs does not matter: the same statistics, the same eval-mode output
-    torch.manual_seed(0)
-    n1, n2 = NinjaNet(dropout=0.0), NinjaNet(dropout=0.0)  # no dropout masks tied to row order
-    n2.load_state_dict(n1.state_dict())
-    x = batch["desc"][batch["valid"]]
-    for net, order in ((n1, (a, p, x)), (n2, (x, p, a))):
-        net.train()
-        torch.manual_seed(1)
-        MultiForward(net)(*order)
     probe = data.val.desc[data.val.valid][:50]
-    assert torch.allclose(n1.encode(probe), n2.encode(probe), atol=1e-5)
+    outs = []
+    for first in (0, 4):  # two different image batches
+        torch.manual_seed(0)
+        ninja = NinjaNet(dropout=0.0)  # no dropout masks tied to row order
+        batch = data.train[torch.arange(first, first + 4)]
+        opt = torch.optim.SGD(ninja.parameters(), lr=0.0)  # no weight change: only the statistics move
+        theta_step(ninja, MultiForward(ninja), build_inversion("unet", 128, cfg.inversion.widths), opt, 1.0, a, p,
+                   batch, ReconstructionLoss(None), cfg.images.size)
+        assert int(ninja.pre[2].num_batches_tracked) == 1 and int(ninja.norm.num_batches_tracked) == 1
+        outs.append(ninja.encode(probe))
+    assert torch.allclose(outs[0], outs[1], atol=1e-6)
+    # the same statistics as a plain BatchNorm forward of the pairs alone (a stage-1 step)
+    torch.manual_seed(0)
+    ref = NinjaNet(dropout=0.0).train()
+    ref(torch.cat([a, p]))
+    assert torch.allclose(ref.encode(probe), outs[0], atol=1e-5)
+    # and the order of the pair inputs does not matter
+    torch.manual_seed(0)
+    swapped = NinjaNet(dropout=0.0).train()
+    MultiForward(swapped)(p, a, probe)
+    assert torch.allclose(swapped.encode(probe), outs[0], atol=1e-5)
 
 
 def test_lambda_zero_reproduces_stage_one(data, tmp_path):
@@ -253,11 +254,13 @@ def test_torchrun_two_processes_match_single_process(photo_sets, tmp_path):
 
 def test_joint_stage_phi_steps_and_adversary_reset(data, tmp_path, monkeypatch):
     """``phi_steps`` Φ-steps per Θ-step, each on its own image batch; ``phi_reset_every`` really
-    re-initialises Φ (fresh weights, empty optimiser state) on schedule."""
+    re-initialises Φ (fresh weights, empty optimiser state) on schedule, after a step's Φ-steps,
+    and warms the fresh Φ up before the next Θ-step meets it."""
     import ninjadesc.training.stages as stages
 
     cfg = data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 4,
-                                   "joint_stage.phi_steps": 2, "joint_stage.phi_reset_every": 3})
+                                   "joint_stage.phi_steps": 2, "joint_stage.phi_reset_every": 3,
+                                   "joint_stage.phi_warmup": 2})
     calls = {"phi": [], "reset": []}
     real_phi_step, real_reset = stages.phi_step, stages.reset_adversary
 
@@ -277,5 +280,19 @@ def test_joint_stage_phi_steps_and_adversary_reset(data, tmp_path, monkeypatch):
     phi = build_inversion("unet", 128, cfg.inversion.widths)
     stage_joint(ninja, phi, 1.0, data.pairs, data.val_pairs, data.train, data.val, cfg, tmp_path, DistInfo(),
                 recon=data.recon)
-    assert len(calls["phi"]) == 8 and len(set(calls["phi"][:2])) == 2  # two different batches per step
-    assert calls["reset"] == [(3, True, 0)]
+    # 4 steps × 2 Φ-steps (two different batches per step), + 2 warm-up steps after the reset
+    assert len(calls["phi"]) == 4 * 2 + 2 and len(set(calls["phi"][:2])) == 2
+    assert calls["reset"] == [(2, True, 0)]  # after step index 2, the third step
+
+
+def test_validate_util_is_the_mean_sos_loss_of_positive_pairs(data):
+    from ninjadesc.losses import sos_loss
+    from ninjadesc.training.stages import validate_util
+
+    torch.manual_seed(0)
+    ninja = NinjaNet.from_conf(data.cfg.ninja).eval()
+    v = data.val_pairs
+    x, y = ninja.encode(v.x[v.label]), ninja.encode(v.y[v.label])
+    n = x.shape[0]
+    expect = [float(sos_loss(x[i:i + 50], y[i:i + 50])) for i in range(0, n, 50) if min(50, n - i) >= 2]
+    assert validate_util(ninja, v, 50) == pytest.approx(sum(expect) / len(expect))

@@ -268,11 +268,13 @@ def _pair_folder(root, name, img1, img2, H):
     return seq
 
 
-@pytest.mark.parametrize("max_side", [160, 320, 1000])
+@pytest.mark.parametrize("max_side", [128, 192, 1000])
 def test_mma_thresholds_are_in_native_pixels_whatever_the_working_size(tmp_path, max_side):
-    # the same 320-px photo twice, with a homography that claims a 1.2 px shift: every correct
-    # match is off by exactly 1.2 native pixels (0.6 working pixels when detection runs at half size)
-    a = np.ascontiguousarray(photo("astronaut")[::2, ::2][:320, :320])
+    # the same 256-px photo twice, with a homography that claims a 1.2 px shift: every correct
+    # match is off by exactly 1.2 native pixels — 0.6 working pixels when detection runs at half
+    # size (max side 128), 0.9 at 192, 1.2 at full size
+    a = np.ascontiguousarray(photo("astronaut")[::2, ::2])
+    assert a.shape[:2] == (256, 256)
     H = np.array([[1, 0, 1.2], [0, 1, 0], [0, 0, 1]], float)
     _pair_folder(tmp_path, "v_shift", a, a, H)
     cfg = get_preset("tiny").with_overrides({"images.match_max_side": max_side})
@@ -392,3 +394,31 @@ def test_utility_takes_several_sequence_folders_of_two_image_pairs_with_other_si
     r = CliRunner().invoke(cli, ["utility", "--sequences", str(tmp_path / "two"), "--sequences", str(tmp_path / "two"),
                                  "--descriptor", "raw:sift", "--preset", "tiny", "--out", str(tmp_path / "u2")])
     assert r.exit_code == 2 and "named 'i_coffee'" in r.output
+
+
+def test_labelled_pairs_draw_negatives_from_the_same_and_other_sequences():
+    from ninjadesc.data.pairs import PatchPairs, labelled_from_pairs
+
+    n = 200
+    g = torch.Generator().manual_seed(0)
+    group = torch.arange(n) % 4
+    xy = torch.rand(n, 2, generator=g) * 400
+    a, p = torch.rand(n, 1, 32, 32, generator=g), torch.rand(n, 1, 32, 32, generator=g)
+    lp = labelled_from_pairs(PatchPairs(a, p, group, xy), seed=0, same_share=0.5)
+    pos, neg = lp.label, ~lp.label
+    assert int(pos.sum()) == n and torch.equal(lp.negative_kind[pos], torch.zeros(n, dtype=torch.long))
+    # find each negative's partner by content, and check its kind and distance independently
+    index = {float(p[j].sum()): j for j in range(n)}
+    kinds = lp.negative_kind[neg]
+    same = 0
+    for i, (kind, y) in enumerate(zip(kinds.tolist(), lp.y[neg])):
+        j = index[float(y.sum())]
+        anchor = int(torch.nonzero((a == lp.x[neg][i]).flatten(1).all(1)).flatten()[0])
+        if kind == 1:
+            same += 1
+            assert group[j] == group[anchor] and float((xy[j] - xy[anchor]).norm()) >= 32
+        else:
+            assert kind == 2 and group[j] != group[anchor]
+    assert 0.35 < same / int(neg.sum()) < 0.65
+    one_group = labelled_from_pairs(PatchPairs(a, p, torch.zeros(n, dtype=torch.long), xy), seed=0, same_share=0.5)
+    assert (one_group.negative_kind[~one_group.label] == 1).all()  # nowhere else to draw from

@@ -5,3 +5,9 @@ images → keypoints → patches → base descriptor → NinjaNet → NinjaDesc 
 """
 
 __version__ = "0.1.0"
+
+# Bumped whenever a change makes earlier results incomparable; stored in every metrics.json and
+# checkpoint, so a resumed bench recomputes (or refuses to resume) cells of another protocol.
+# 2: MMA in native pixels, FPR95 negatives from the same sequence, BatchNorm statistics of stage 3
+#    from the pairs once per step, stage 3 keeps its last epoch.
+PROTOCOL_VERSION = 2

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
 from ninjadesc.data.images import ImageSet
 from ninjadesc.engine import DistInfo
@@ -60,14 +61,21 @@ class Bench:
         self.did_work = False
         self._utility_data: UtilityData | None = None
         base_seed = cfg.runtime.seed
-        self.seeds = [base_seed] + [s for s in (seeds or []) if s != base_seed]  # the config's seed first
+        self.seeds = list(dict.fromkeys([base_seed, *(seeds or [])]))  # the config's seed first, no repeats
+        if len(self.seeds) > 1 and cfg.joint_stage.lam not in lams:
+            log.warning("bench: the default λ = %g (joint_stage.lam) is not in --lams; only raw and keypoints-only "
+                        "get the extra seeds", cfg.joint_stage.lam)
 
     # ------------------------------------------------------------------ cells
     def _cell(self, folder: Path, what: str, fn) -> dict[str, Any]:
         done = folder / "metrics.json"
         if done.is_file():
-            log.info("bench: %s done, skipping", what)
-            return read_json(done)
+            m = read_json(done)
+            if m.get("protocol") == PROTOCOL_VERSION:
+                log.info("bench: %s done, skipping", what)
+                return m
+            log.warning("bench: %s was measured under protocol %s, not %s: recomputing", what, m.get("protocol"),
+                        PROTOCOL_VERSION)
         log.info("bench: %s", what)
         self.did_work = True
         return fn()
@@ -108,14 +116,14 @@ class Bench:
         """Stages 1–2 once, then stage 3 for every λ missing (all from the same stage-2 state)."""
         cfg = self.base_cfg(base)
         root = self.out / base
-        todo = [lam for lam in self.lams if not (root / lam_name(lam) / "metrics.json").is_file()]
+        todo = [lam for lam in self.lams if not _current(root / lam_name(lam) / "metrics.json")]
         results = {lam: read_json(root / lam_name(lam) / "metrics.json") for lam in self.lams if lam not in todo}
         if not todo:
             return results
         self.did_work = True
         data = prepare(cfg, self.images["train"], self.images["val"], self.d, self.cache_dir, self.skip_bad)
         s12 = root / "stages12"
-        if (s12 / "stages12.json").is_file():
+        if _current(s12 / "stages12.json"):
             from ninjadesc.training.train import load_stages_12
 
             theta0, phi0 = load_stages_12(data, s12)
@@ -124,6 +132,7 @@ class Bench:
             if self.d.is_main:
                 cfg.save(s12 / "config.yaml")
             theta0, phi0, r12 = train_stages_12(data, s12, self.d, resume=True)
+            r12["protocol"] = PROTOCOL_VERSION
             if self.d.is_main:
                 write_json(s12 / "stages12.json", r12)
         for lam in todo:
@@ -136,7 +145,8 @@ class Bench:
                 run.mkdir(parents=True, exist_ok=True)
                 lcfg.save(run / "config.yaml")
             r3 = train_stage_3(data, theta, phi, run, self.d, resume=True)
-            m = {"base": base, "lambda": lam, "preset": cfg.preset, "stages": {**r12, "stage3_joint": r3},
+            m = {"protocol": PROTOCOL_VERSION, "base": base, "lambda": lam, "preset": cfg.preset,
+                 "stages": {**{k: v for k, v in r12.items() if k.startswith("stage")}, "stage3_joint": r3},
                  "final_val_fpr95": r3["best_score"], "stage3_select": lcfg.joint_stage.select,
                  "stage3_selected_epoch": r3["best_epoch"], "wall_s": time.perf_counter() - t0,
                  "stages12_from": str(s12)}
@@ -194,6 +204,11 @@ class Bench:
         return results
 
 
+def _current(file: Path) -> bool:
+    """A finished cell of this protocol version."""
+    return file.is_file() and read_json(file).get("protocol") == PROTOCOL_VERSION
+
+
 def attack_folder(seed: int, base_seed: int) -> str:
     return "attack" if seed == base_seed else f"attack_seed{seed}"
 
@@ -242,6 +257,7 @@ def attack_row(runs: list[dict[str, Any]]) -> dict[str, Any]:
         row[k] = float(np.mean([r[k] for r in runs]))
     row["seeds"] = [r.get("seed") for r in runs]
     row["ssim_per_seed"] = [r["ssim"] for r in runs]
+    row["ssim_seed_range"] = [min(row["ssim_per_seed"]), max(row["ssim_per_seed"])]
     row["wall_s"] = float(sum(r.get("wall_s") or 0 for r in runs))
     row["converged"] = [(r.get("learning_curve") or {}).get("converged") for r in runs]
     per_image = seed_mean([r["per_image"]["ssim"] for r in runs])
@@ -276,7 +292,8 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
             r["gap_closed_pct"] = 100.0 * (raw_ssim - r["ssim"]) / gap if gap > 0 else None
             ci = paired_privacy(rows["raw"]["ssim_per_image"], r["ssim_per_image"], floors, bench.cfg.runtime.seed)
             r["ssim_diff_vs_raw"] = ci["diff"]
-            r["gap_closed_ci_pct"] = [100.0 * v for v in ci["gap_closed"]["ci"]] if gap > 0 else None
+            g = ci["gap_closed"]["ci"]
+            r["gap_closed_ci_pct"] = [100.0 * v for v in g] if g and gap > 0 else None
         # compute: attacks, utility evaluations, stages 1–2 once, stage 3 per λ (the mean image is shared)
         walls = [v.get("wall_s") or 0 for k, v in rows.items() if k != "mean-image"]
         walls += [v.get("train_wall_s") or 0 for v in rows.values()]

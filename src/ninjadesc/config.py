@@ -60,6 +60,7 @@ class NinjaConf:
     hidden: int = 256
     n_blocks: int = 1
     dropout: float = 0.1
+    residual: bool = False  # start at the identity: y = normalise(x + g·NinjaNet(x)), gate g = 0 at init
 
 
 @dataclass
@@ -137,7 +138,8 @@ class JointStageConf:
     patch_batch: int = 968
     image_batch: int = 64
     phi_steps: int = 1  # Φ-steps per Θ-step (each on its own image batch)
-    phi_reset_every: int = 0  # re-initialise Φ from scratch every this many steps (0: never)
+    phi_reset_every: int = 0  # re-initialise Φ from scratch every this many steps (0: never) ...
+    phi_warmup: int = 100  # ... and train the fresh Φ this many Φ-steps before Θ meets it again
     # which epoch's Θ is kept: ``last`` (consistent with the objective; the paper's FPR95 rule can
     # keep an early, less private epoch) or ``fpr95`` (the paper's rule, for reproductions)
     select: str = "last"

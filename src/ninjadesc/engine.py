@@ -316,7 +316,7 @@ def _resume(stage: Stage, path: Path) -> dict[str, Any]:
     for key, want in stage.metadata.items():
         have = meta.get(key)
         want_s = want if isinstance(want, str) else json.dumps(want)
-        if have is not None and have != want_s:
+        if have != want_s:  # a key the checkpoint lacks comes from an older version: refuse too
             raise NinjaError(f"cannot resume from {path}: it was trained with {key}={have}, this run "
                              f"uses {want_s}; use a new output folder or the same settings")
     for name, m in stage.models.items():

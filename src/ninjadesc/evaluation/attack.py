@@ -31,6 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
 from ninjadesc.data.images import ImageSet
 from ninjadesc.engine import DistInfo, load_weights, save_weights
@@ -69,10 +70,12 @@ def provenance(descriptor: Descriptor, cfg: Config, train: ImageSet, val: ImageS
     base weights), the preset, the content of its training and validation photos, its budget."""
     return {"descriptor": descriptor.spec, "base_key": descriptor.base.key if descriptor.base is not None else "",
             "preset": cfg.preset, "train_fingerprint": train.fingerprint(), "val_fingerprint": val.fingerprint(),
-            "arch": budget.arch, "widths": list(budget.widths), "steps": budget.steps}
+            "arch": budget.arch, "widths": list(budget.widths), "steps": budget.steps, "lr": budget.lr,
+            "lr_schedule": budget.schedule, "batch": budget.batch}
 
 
-PROVENANCE_MUST_MATCH = ("descriptor", "base_key", "preset", "train_fingerprint", "val_fingerprint")
+PROVENANCE_MUST_MATCH = ("descriptor", "base_key", "preset", "train_fingerprint", "val_fingerprint", "arch", "widths",
+                         "steps", "lr", "lr_schedule", "batch")
 
 
 def check_provenance(file: Path, have: dict[str, str], want: dict[str, Any]) -> None:
@@ -83,7 +86,7 @@ def check_provenance(file: Path, have: dict[str, str], want: dict[str, Any]) -> 
         if h != w:
             what = {"train_fingerprint": "training photos", "val_fingerprint": "validation photos"}.get(key, key)
             raise NinjaError(f"{file} cannot be reused here: its {what} differ ({key} {h!r} there, {w!r} here). "
-                             f"Train the raw attacker with the same photos and preset, or drop --raw-attack")
+                             f"Train the raw attacker with the same photos, preset and budget, or drop --raw-attack")
 
 
 # --------------------------------------------------------------------------- database attacks
@@ -303,7 +306,7 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
     per_image = batch_metrics(pred, te.images)
     summary = summarise(per_image)
     metrics = {
-        "descriptor": descriptor.spec, "mode": mode, "arch": meta.pop("arch", budget.arch),
+        "protocol": PROTOCOL_VERSION, "descriptor": descriptor.spec, "mode": mode, "arch": meta.pop("arch", budget.arch),
         "widths": budget.widths, "preset": cfg.preset, "seed": seed, "steps": budget.steps,
         "batch": budget.batch, "lr": budget.lr, "lr_schedule": budget.schedule, "perceptual": cfg.recon.perceptual,
         "mae": summary["mae"], "ssim": summary["ssim"], "psnr": summary["psnr"],

@@ -8,7 +8,9 @@ under test against the raw base and the descriptor-free floor:
   floor is the larger of the keypoint-only and mean-image means, recomputed in every resample.
 
 Per-image values of several attacker seeds are averaged first (the seeds' mean attacker), so the
-interval is over images. Percentile intervals from ``scipy.stats.bootstrap`` with a seeded RNG.
+interval is over images; the spread between seeds is reported beside it, not folded in.
+Percentile intervals from ``scipy.stats.bootstrap`` with a seeded RNG. Where raw is not above the
+floor the gap is undefined (``None``).
 """
 
 from __future__ import annotations
@@ -56,13 +58,19 @@ def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence
 
     def gap(r_, x_, *f_, axis=-1):
         floor = np.max(np.stack([np.mean(f, axis=axis) for f in f_]), axis=0)
-        return (np.mean(r_, axis=axis) - np.mean(x_, axis=axis)) / (np.mean(r_, axis=axis) - floor)
+        den = np.mean(r_, axis=axis) - floor
+        with np.errstate(divide="ignore", invalid="ignore"):  # raw at or below the floor: undefined
+            return np.where(den > 0, (np.mean(r_, axis=axis) - np.mean(x_, axis=axis)) / den, np.nan)
 
     samples = (r, x, *fl)
     out = {"n_images": int(r.size), "level": LEVEL, "resamples": N_RESAMPLES}
     for name, fn in (("diff", diff), ("gap_closed", gap)):
+        point = float(fn(*samples))
+        if not np.isfinite(point):
+            out[name] = {"mean": None, "ci": None}
+            continue
         lo, hi = _ci(samples, fn, seed)
-        out[name] = {"mean": float(fn(*samples)), "ci": [lo, hi]}
+        out[name] = {"mean": point, "ci": [lo, hi] if np.isfinite([lo, hi]).all() else None}
     return out
 
 

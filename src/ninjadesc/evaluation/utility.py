@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
 from ninjadesc.data.pairs import labelled_from_pairs, phototour_test_pairs, sequence_pairs
 from ninjadesc.data.sequences import read_sequence_roots
@@ -86,7 +87,7 @@ class UtilityData:
 def evaluate_utility(d: Descriptor, data: UtilityData) -> dict[str, Any]:
     t0 = time.perf_counter()
     cfg = data.cfg
-    m: dict[str, Any] = {"descriptor": d.spec, "label": d.label, "preset": cfg.preset}
+    m: dict[str, Any] = {"protocol": PROTOCOL_VERSION, "descriptor": d.spec, "label": d.label, "preset": cfg.preset}
     m.update(evaluate_mma(d, data.sequences, cfg))
     for k in PATCH_KEYS:
         m[k] = None

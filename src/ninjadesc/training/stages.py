@@ -43,20 +43,23 @@ PAIR_STREAM = "pairs"  # the patch-pair order depends on (seed, epoch) only, in 
 
 
 class MultiForward(nn.Module):
-    """Runs one network on several inputs as **one** concatenated batch and splits the output.
+    """Runs NinjaNet on several inputs as **one** concatenated batch and splits the output.
 
     One forward per step is what DistributedDataParallel expects, and it keeps NinjaNet's
-    BatchNorm honest: every input of a step (anchors, positives, image keypoints) is normalised
-    with the same batch statistics, and the running statistics that eval mode (deployment) uses
-    are updated once per step from all of them — not three times, drifting toward whichever
-    batch came last."""
+    BatchNorm honest: every input of a step is normalised with the same batch statistics, taken
+    from the first ``stats_inputs`` inputs (the anchors and positives), and the running statistics
+    that eval mode (deployment) uses are updated once per step from them — never from whichever
+    batch came last. So the image keypoints of a Θ-step do not shift the deployed normalisation,
+    and a λ = 0 step is exactly a stage-1 step."""
 
-    def __init__(self, net: nn.Module):
+    def __init__(self, net: nn.Module, stats_inputs: int = 2):
         super().__init__()
         self.net = net
+        self.stats_inputs = stats_inputs
 
     def forward(self, *xs: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        out = self.net(torch.cat(xs))
+        rows = sum(x.shape[0] for x in xs[: self.stats_inputs])
+        out = self.net(torch.cat(xs), stats_rows=rows)
         return tuple(out.split([x.shape[0] for x in xs]))
 
 
@@ -73,6 +76,18 @@ def validate_util(ninja: NinjaNet, val: LabelledDescriptors, batch: int) -> floa
     losses = [float(sos_loss(x[i:i + batch], y[i:i + batch])) for i in range(0, x.shape[0] - 1, batch)
               if x[i:i + batch].shape[0] >= 2]
     return sum(losses) / len(losses) if losses else float("nan")
+
+
+@torch.no_grad()
+def batched_recon(recon: ReconstructionLoss, pred: torch.Tensor, target: torch.Tensor, batch: int,
+                  dev: torch.device, amp: torch.dtype | None) -> float:
+    """Mean L_recon over image batches (a perceptual backbone on a whole set at once would not fit)."""
+    tot = 0.0
+    for i in range(0, pred.shape[0], batch):
+        with autocast(dev, amp):
+            r, _ = recon(pred[i:i + batch].to(dev), target[i:i + batch].to(dev))
+        tot += float(r) * pred[i:i + batch].shape[0]
+    return tot / max(1, pred.shape[0])
 
 
 def joint_lr(cfg: Config) -> float:
@@ -222,6 +237,11 @@ def reset_adversary(phi: nn.Module, opt: torch.optim.Optimizer, cfg: Config, see
     opt.state.clear()
 
 
+# the joint-stage settings a checkpoint must share to be resumed
+JOINT_RESUME_KEYS = ("lr", "lr_sift", "lr_phi", "steps_per_epoch", "patch_batch", "image_batch", "phi_steps",
+                     "phi_reset_every", "phi_warmup", "select")
+
+
 def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescriptors, val_pairs: LabelledDescriptors,
                 train: SampleSet, val: SampleSet, cfg: Config, folder: Path, d: DistInfo, resume: bool = False,
                 metadata: dict | None = None, recon: ReconstructionLoss | None = None) -> dict[str, Any]:
@@ -253,12 +273,17 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
                        desc=f"stage 3 joint λ={lam:g} {epoch + 1}/{jc.epochs}", unit="step")
         for i, (pidx, iidxs) in enumerate(bar):
             step = epoch * jc.steps_per_epoch + i
-            if jc.phi_reset_every and step and step % jc.phi_reset_every == 0:
-                reset_adversary(phi, opt_phi, cfg, seed, step)
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
                            batches[0], recon, size, amp)
             r = sum(phi_step(ninja, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
+            if jc.phi_reset_every and (step + 1) % jc.phi_reset_every == 0 and step + 1 < jc.epochs * jc.steps_per_epoch:
+                # a fresh Φ, trained on the current Θ before the next Θ-step relies on it
+                reset_adversary(phi, opt_phi, cfg, seed, step)
+                warm = epoch_batches(len(train), jc.image_batch, seed, "phi_warmup", step, d, jc.phi_warmup)
+                for idx in warm:
+                    phi_step(ninja, phi, phi_fwd, opt_phi, {key: v.to(dev) for key, v in train[idx].items()},
+                             recon, size, amp)
             tot["util"] += t["util"]
             tot["recon_theta"] += t["recon_theta"]
             tot["recon_phi"] += r
@@ -270,16 +295,16 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         f = validate_fpr95(ninja, val_pairs)
         pred = predict(phi, encoded_samples(ninja, val), cfg.attack.batch, dev, amp)
         m = summarise(batch_metrics(pred, val.images))
-        r, _ = recon(pred.to(dev), val.images.to(dev))
+        r = batched_recon(recon, pred, val.images, cfg.attack.batch, dev, amp)
         u = validate_util(ninja, val_pairs, jc.patch_batch)
-        return {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": float(r),
-                "objective": u - lam * float(r)}
+        return {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
 
     if jc.select not in ("last", "fpr95"):
         raise NinjaError(f"unknown joint_stage.select {jc.select!r}; use last or fpr95")
     stage = Stage("stage3_joint", {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi},
                   jc.epochs, train_epoch, validate, higher_is_better=False, seed=seed,
-                  metadata={**(metadata or {}), "lambda": lam}, keep="last" if jc.select == "last" else "best")
+                  metadata={**(metadata or {}), "lambda": lam, "joint": {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}},
+                  keep="last" if jc.select == "last" else "best")
     result = run_stage(stage, folder, d, resume)
     unwrap(phi).eval()
     return result

@@ -16,6 +16,7 @@ folder, and :func:`train_stage_3` start any number of λ runs from there (the be
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from typing import Any
 import torch
 import torch.nn as nn
 
+from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
 from ninjadesc.data.images import ImageSet
 from ninjadesc.engine import DistInfo, load_weights, save_weights
@@ -72,7 +74,7 @@ def prepare(cfg: Config, train_images: ImageSet, val_images: ImageSet, d: DistIn
 def _metadata(data: TrainData) -> dict[str, Any]:
     """Stored with every stage's weights; resuming or reusing stages refuses a mismatch."""
     return {"base": data.base.key, "preset": data.cfg.preset, "perceptual": data.cfg.recon.perceptual,
-            **data.fingerprints}
+            "protocol": PROTOCOL_VERSION, **data.fingerprints}
 
 
 def train_stages_12(data: TrainData, folder: Path, d: DistInfo, resume: bool = False) -> tuple[NinjaNet, nn.Module, dict]:
@@ -106,7 +108,8 @@ def load_stages_12(data: TrainData, folder: Path) -> tuple[NinjaNet, nn.Module]:
     for f, mods in zip(files, ({"ninjanet": ninja}, {"phi": phi})):
         meta = load_weights(f, mods)
         for key, want in _metadata(data).items():
-            if key in meta and meta[key] != want:
+            want = want if isinstance(want, str) else json.dumps(want)
+            if meta.get(key) != want:
                 raise NinjaError(f"{f} was trained with {key}={meta[key]}, this run uses {want}; train stages 1–2 "
                                  f"for these settings or start stage 3 from a matching folder")
     return ninja, phi
@@ -155,6 +158,7 @@ def main(cfg: Config, train_images: ImageSet, val_images: ImageSet, out: str | P
         results = stages_12_results(Path(stages_from))
     results["stage3_joint"] = train_stage_3(data, ninja, phi, out, d, resume)
     metrics = {
+        "protocol": PROTOCOL_VERSION,
         "base": cfg.base, "base_key": data.base.key, "lambda": cfg.joint_stage.lam, "preset": cfg.preset,
         "perceptual": cfg.recon.perceptual,
         "perceptual_source": getattr(data.recon.backbone, "source", None),
