@@ -207,8 +207,9 @@ def train(images_all, split, skip_bad_images, train_images, val_images, base, we
         st = m["stages"]
         s12 = (f"stage 1 FPR95 {st['stage1_utility']['best_score']:.4f}, stage 2 SSIM "
                f"{st['stage2_inversion']['best_score']:.3f}, " if "stage1_utility" in st else f"stages 1–2 from {stages_from}, ")
-        click.echo(f"run {out}: {s12}stage 3 FPR95 {m['final_val_fpr95']:.4f} (epoch {m['stage3_selected_epoch'] + 1} "
-                   f"kept, rule {m['stage3_select']}) ({m['wall_s']:.0f} s)")
+        s3 = (f"stage 3 FPR95 {m['final_val_fpr95']:.4f} (epoch {m['stage3_selected_epoch'] + 1} kept, rule "
+              f"{m['stage3_select']})" if m["final_val_fpr95"] is not None else "no stage 3 (joint_stage.epochs=0)")
+        click.echo(f"run {out}: {s12}{s3} ({m['wall_s']:.0f} s)")
 
 
 @cli.command()
@@ -216,12 +217,15 @@ def train(images_all, split, skip_bad_images, train_images, val_images, base, we
 @click.option("--preset", type=click.Choice(PRESETS), default="demo", show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
 def demo(out, preset, overrides) -> None:
-    """The whole method on photographs embedded in scikit-image: no download, a few minutes."""
-    from ninjadesc.demo import run_demo
+    """The whole method on photographs that ship with the installed packages: no download, minutes."""
+    from ninjadesc.demo import run_demo, summary_table
 
     m = run_demo(Path(out), preset, list(overrides))
-    click.echo(f"demo finished in {m['wall_s']:.0f} s: attack SSIM raw {m['attack_raw']['ssim']:.3f} vs "
-               f"NinjaDesc {m['attack_ninjadesc']['ssim']:.3f}; see {out}/reconstructions.png and {out}/metrics.json")
+    click.echo(f"demo finished in {m['wall_s']:.0f} s on {m['attack_raw']['n_images']} held-out photos\n")
+    click.echo(summary_table(m) + "\n")
+    for k, v in m["figures"].items():
+        click.echo(f"{k:>16}: {v}")
+    click.echo(f"{'numbers':>16}: {Path(out) / 'metrics.json'}")
 
 
 # --------------------------------------------------------------------------- evaluation

@@ -261,8 +261,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "utility_stage.batch": 1024,
         "inversion_stage.lr": 1e-3,
         "inversion_stage.batch": 8,
-        # 1,000 steps for stage 2 and every attacker: both bases' sweep (raw, floors, three λ) then fits
-        # in ~1.5 h on two cores; the raw attacker still clears the floor by > 0.1 SSIM (README)
+        # 1,000 steps for stage 2 (Φ's initialisation; every fresh attacker has its own budget below)
         "inversion_stage.epochs": 4,
         "inversion_stage.steps_per_epoch": 250,
         # a 1,000-step joint stage instead of the paper's 20 epochs: larger rates, Φ's as in stage 2
@@ -275,8 +274,11 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "joint_stage.image_batch": 8,
         "attack.widths": [16, 32, 64, 128, 128],
         "attack.lr": 1e-3,
+        # 2,000 steps with a cosine decay: raw SIFT's attacker is within ~0.01 validation SSIM of a
+        # 4,000-step one there (docs/frontier.md), at half the cost of every cell of the sweep
+        "attack.lr_schedule": "cosine",
         "attack.batch": 8,
-        "attack.steps": 1_000,
+        "attack.steps": 2_000,
         "attack.val_every": 250,
         "attack.inverse_mlp_steps": 2_000,
         "eval.hp_patches_per_seq": 300,

@@ -1,28 +1,39 @@
-"""``ninjadesc demo``: the main job on the embedded default data, with no download.
+"""``ninjadesc demo``: the whole story on the embedded default data, with no download.
 
-The photographs that ship inside scikit-image are written to ``OUT/data/{train,val,test}``; the
-three stages train NinjaNet for SIFT with generated patch pairs (``OUT/run``); then two fresh
-attackers with the same budget invert the raw SIFT maps and the NinjaDesc maps of the held-out
-photos (``OUT/attack_raw``, ``OUT/attack_ninjadesc``). ``OUT/reconstructions.png`` shows
-original | raw inversion | NinjaDesc inversion; ``OUT/metrics.json`` holds the numbers.
+1. The photographs that ship inside installed packages are written to ``OUT/data/{train,val,test}``
+   (training photos as many random crops) and the six held-out photos become image pairs with
+   known homographies in ``OUT/data/pairs``.
+2. NinjaNet is trained for SIFT, all three stages (``OUT/run``).
+3. Three fresh attackers with one budget invert the held-out photos' maps: raw SIFT (it leaks),
+   NinjaDesc (it should conceal) and keypoints only (what positions alone give: the floor).
+4. Matching utility: MMA of raw SIFT and of NinjaDesc on the pairs.
+
+Outputs: ``reconstructions.png`` (original | raw | NinjaDesc | keypoints only, SSIM under each),
+``matches.png`` (one pair, both descriptors), ``metrics.json`` and ``report.html`` (one page that
+embeds both figures).
 """
 
 from __future__ import annotations
 
+import html
 import time
 from pathlib import Path
 from typing import Any
 
 from ninjadesc.config import get_preset
 from ninjadesc.data.images import image_set
-from ninjadesc.data.skimage_photos import write_demo_images
+from ninjadesc.data.sequences import read_sequences
+from ninjadesc.data.skimage_photos import SOURCES, write_demo_images, write_demo_pairs
 from ninjadesc.engine import DistInfo
 from ninjadesc.evaluation.attack import run_attack
-from ninjadesc.evaluation.image_metrics import batch_metrics
-from ninjadesc.evaluation.spec import resolve
-from ninjadesc.report.figures import image_grid
+from ninjadesc.evaluation.mma import evaluate_mma, mutual_nn, to_native, warp_points
+from ninjadesc.evaluation.spec import Descriptor, features_for_image, resolve
+from ninjadesc.report.attacks import comparison_grid
+from ninjadesc.report.figures import match_figure
 from ninjadesc.training.train import main as train_main
 from ninjadesc.utils import environment, resolve_device, seed_everything, write_json
+
+ATTACKS = (("raw", "attack_raw"), ("ninjadesc", "attack_ninjadesc"), ("kponly", "attack_kponly"))
 
 
 def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None,
@@ -32,49 +43,85 @@ def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None
     cfg = get_preset(preset).with_overrides(list(overrides or []))
     seed_everything(cfg.runtime.seed)
     d = DistInfo(0, 1, resolve_device(cfg.runtime.device))
-    folders = write_demo_images(out / "data")
+    folders = write_demo_images(out / "data", seed=cfg.runtime.seed)
+    pairs_dir = write_demo_pairs(folders["test"], out / "data" / "pairs", cfg, cfg.runtime.seed)
     sets = {k: image_set(v) for k, v in folders.items()}
     cache = cache_dir if cache_dir is not None else out / "cache"
+    # every held-out photo is shown, and the attackers keep a figure of each
+    cfg = cfg.with_overrides({"attack.n_figure": len(sets["test"])})
     train = train_main(cfg, sets["train"], sets["val"], out / "run", d, cache_dir=cache)
-    raw = resolve(f"raw:{cfg.base}", cfg.base_weights)
-    ninja = resolve(str(out / "run"))
-    a_raw = run_attack(cfg, raw, sets["train"], sets["val"], sets["test"], out / "attack_raw", d, cache_dir=cache)
-    a_nd = run_attack(cfg, ninja, sets["train"], sets["val"], sets["test"], out / "attack_ninjadesc", d,
-                      cache_dir=cache)
-    _figure(out, cfg, raw, ninja, sets, cache)
+    specs = {"raw": resolve(f"raw:{cfg.base}", cfg.base_weights), "ninjadesc": resolve(str(out / "run")),
+             "kponly": resolve(f"kponly:{cfg.base}", cfg.base_weights)}
+    attacks = {key: run_attack(cfg, specs[key], sets["train"], sets["val"], sets["test"], out / folder, d,
+                               cache_dir=cache) for key, folder in ATTACKS}
+    comparison_grid([out / folder for _, folder in ATTACKS], out / "reconstructions.png",
+                    [f"raw {cfg.base}", f"NinjaDesc λ={cfg.joint_stage.lam:g}", "keypoints only"])
+    seqs = read_sequences(pairs_dir)
+    mma = {key: evaluate_mma(specs[key], seqs, cfg) for key in ("raw", "ninjadesc")}
+    _matches(out / "matches.png", seqs[0], {f"raw {cfg.base}": specs["raw"], "NinjaDesc": specs["ninjadesc"]}, cfg)
+    raw, nd, kp = (attacks[k]["ssim"] for k in ("raw", "ninjadesc", "kponly"))
     metrics = {
         "preset": cfg.preset, "base": cfg.base, "lambda": cfg.joint_stage.lam,
         "train": {k: train[k] for k in ("final_val_fpr95", "wall_s", "perceptual", "perceptual_source")},
-        "stage_best": {k: v["best_score"] for k, v in train["stages"].items()},
-        "attack_raw": {k: a_raw[k] for k in ("ssim", "psnr", "mae", "n_images", "steps")},
-        "attack_ninjadesc": {k: a_nd[k] for k in ("ssim", "psnr", "mae", "n_images", "steps")},
-        "images": {k: list(v.names) for k, v in sets.items()},
+        **{f"attack_{k}": {m: a[m] for m in ("ssim", "psnr", "mae", "n_images", "steps")} for k, a in attacks.items()},
+        "gap_raw_minus_kponly": raw - kp,
+        "gap_closed": (raw - nd) / (raw - kp) if raw > kp else None,
+        "utility": {"mma@3_raw": mma["raw"]["mma"]["3"], "mma@3_ninjadesc": mma["ninjadesc"]["mma"]["3"],
+                    "n_pairs": mma["raw"]["n_pairs"], "mean_matches_raw": mma["raw"]["mean_matches"],
+                    "mean_matches_ninjadesc": mma["ninjadesc"]["mean_matches"],
+                    "mma_raw": mma["raw"]["mma"], "mma_ninjadesc": mma["ninjadesc"]["mma"]},
+        "images": {k: list(v.names) for k, v in sets.items()}, "sources": SOURCES,
+        "figures": {"reconstructions": str(out / "reconstructions.png"), "matches": str(out / "matches.png"),
+                    "report": str(out / "report.html")},
         "wall_s": time.perf_counter() - t0, "environment": environment(),
     }
     write_json(out / "metrics.json", metrics)
+    _report(out, metrics)
     return metrics
 
 
-def _figure(out: Path, cfg, raw, ninja, sets, cache) -> None:
-    """original | inversion of raw SIFT | inversion of NinjaDesc, from the two attack folders."""
-    import torch
+def _matches(path: Path, seq, descriptors: dict[str, Descriptor], cfg) -> None:
+    """Mutual-NN matches of one pair for each descriptor; correct = within 3 native pixels."""
+    img1, img2 = seq.load(0), seq.load(1)
+    panels = []
+    for title, desc in descriptors.items():
+        kp1, d1, s1 = features_for_image(desc, "1", img1, cfg)
+        kp2, d2, s2 = features_for_image(desc, "2", img2, cfg)
+        m = mutual_nn(d1, d2)
+        xy1, xy2 = to_native(kp1.xy, s1)[m[:, 0]], to_native(kp2.xy, s2)[m[:, 1]]
+        correct = (warp_points(xy1, seq.H[1]) - xy2).norm(dim=1) <= 3
+        panels.append({"title": title, "img1": img1, "img2": img2, "xy1": xy1, "xy2": xy2, "correct": correct})
+    match_figure(panels, path)
 
-    from ninjadesc.engine import load_weights
-    from ninjadesc.inverter import predict, to_channels_last
-    from ninjadesc.models.inversion import build_inversion
 
-    cols = []
-    caps = []
-    target = None
-    for title, desc, folder in (("raw " + cfg.base, raw, "attack_raw"), ("NinjaDesc λ=%g" % cfg.joint_stage.lam, ninja,
-                                                                          "attack_ninjadesc")):
-        te = desc.samples(sets["test"], cfg, False, cache, False, "test")
-        phi = build_inversion(cfg.attack.arch, 128, cfg.attack.widths, cfg.inversion.pretrained, cfg.inversion.weights)
-        load_weights(out / folder / "attacker.safetensors", {"phi": phi})
-        pred = predict(to_channels_last(phi).eval(), te, cfg.attack.batch, torch.device("cpu"))
-        m = batch_metrics(pred, te.images)
-        target = te
-        cols.append((title, list(pred)))
-        caps.append([f"SSIM {s:.2f}  PSNR {p:.1f}" for s, p in zip(m["ssim"], m["psnr"])])
-    image_grid([("original", list(target.images))] + cols, out / "reconstructions.png", row_labels=target.names,
-               captions=[None] + caps, tile=2.0)
+def summary_table(m: dict[str, Any]) -> str:
+    """The numbers a newcomer needs, as plain text."""
+    u = m["utility"]
+    rows = [("descriptor", "attacker SSIM ↓", "MMA@3 ↑"),
+            (f"raw {m['base']}", f"{m['attack_raw']['ssim']:.3f}", f"{100 * u['mma@3_raw']:.1f} %"),
+            (f"NinjaDesc λ={m['lambda']:g}", f"{m['attack_ninjadesc']['ssim']:.3f}",
+             f"{100 * u['mma@3_ninjadesc']:.1f} %"),
+            ("keypoints only", f"{m['attack_kponly']['ssim']:.3f}", "–")]
+    w = [max(len(r[i]) for r in rows) for i in range(3)]
+    lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
+    gap = m["gap_closed"]
+    lines.append(f"NinjaDesc closes {100 * gap:.0f} % of the raw → keypoints-only gap" if gap is not None else
+                 "raw SIFT leaks no more than keypoints alone here: no gap to close")
+    return "\n".join(lines)
+
+
+def _report(out: Path, m: dict[str, Any]) -> None:
+    from ninjadesc.report.bench_report import _img
+
+    n = m["attack_raw"]["n_images"]
+    page = (f"<!doctype html><html><head><meta charset='utf-8'><title>NinjaDesc demo</title><style>"
+            f"body{{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}}img{{max-width:100%}}"
+            f"pre{{background:#f5f5f5;padding:1em}}</style></head><body><h1>NinjaDesc demo</h1>"
+            f"<p>Three attackers with the same budget ({m['attack_raw']['steps']} steps each) were trained from "
+            f"scratch to turn sparse descriptor maps back into photographs, then shown {n} photos they never "
+            f"saw. Raw {html.escape(m['base'])} descriptors leak the image; NinjaDesc should leave little more than "
+            f"the keypoint positions do. Matching is measured on {m['utility']['n_pairs']} image pairs made "
+            f"from the same photos.</p><pre>{html.escape(summary_table(m))}</pre>"
+            f"<h2>Reconstructions</h2>{_img(out / 'reconstructions.png')}<h2>Matches</h2>{_img(out / 'matches.png')}"
+            f"<p>Photographs: {html.escape(m['sources'])}. Wall time {m['wall_s']:.0f} s.</p></body></html>")
+    (out / "report.html").write_text(page)

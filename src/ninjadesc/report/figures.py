@@ -70,3 +70,34 @@ def line_plot(series: dict[str, tuple[Sequence[float], Sequence[float]]], path: 
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def match_figure(panels: Sequence[dict], path: str | Path, dpi: int = 100) -> Path:
+    """Matches of one image pair, one row per descriptor.
+
+    Each panel: ``title``, ``img1`` / ``img2`` ``(3, H, W)`` in [0, 1], ``xy1`` / ``xy2`` ``(M, 2)``
+    matched keypoints in those images' pixels and ``correct`` ``(M,)`` bool — drawn green
+    (correct) or red (wrong), side by side.
+    """
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 3.2 * len(panels)), squeeze=False)
+    for ax, p in zip(axes[:, 0], panels):
+        a, b = _np(p["img1"]), _np(p["img2"])
+        h = max(a.shape[0], b.shape[0])
+        canvas = np.ones((h, a.shape[1] + b.shape[1], 3))
+        canvas[: a.shape[0], : a.shape[1]] = a
+        canvas[: b.shape[0], a.shape[1]:] = b
+        ax.imshow(canvas, interpolation="nearest")
+        x1, x2 = np.asarray(p["xy1"], float), np.asarray(p["xy2"], float) + [a.shape[1], 0]
+        ok = np.asarray(p["correct"], bool)
+        for good, color in ((False, "#d62728"), (True, "#2ca02c")):  # wrong first, correct on top
+            sel = ok == good
+            if sel.any():
+                ax.plot(np.stack([x1[sel, 0], x2[sel, 0]]), np.stack([x1[sel, 1], x2[sel, 1]]), color=color,
+                        lw=0.6, alpha=0.7)
+        ax.set_title(f"{p['title']}: {int(ok.sum())} of {len(ok)} matches correct", fontsize=9)
+        ax.set_axis_off()
+    fig.tight_layout(pad=0.3)
+    path = Path(path)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
