@@ -296,3 +296,25 @@ def test_validate_util_is_the_mean_sos_loss_of_positive_pairs(data):
     n = x.shape[0]
     expect = [float(sos_loss(x[i:i + 50], y[i:i + 50])) for i in range(0, n, 50) if min(50, n - i) >= 2]
     assert validate_util(ninja, v, 50) == pytest.approx(sum(expect) / len(expect))
+
+
+def test_grouped_pair_batches_come_in_chunks_of_one_photo():
+    from ninjadesc.engine import grouped_batches
+
+    group = torch.arange(400) % 10  # 10 photos, 40 pairs each
+    batches = list(grouped_batches(group, 32, 8, 0, "pairs", 0, DistInfo()))
+    assert len(batches) == 400 // 32 and all(b.numel() == 32 for b in batches)
+    for b in batches:
+        chunks = group[b].view(4, 8)
+        assert (chunks == chunks[:, :1]).all()  # each chunk of 8 from one photo
+    flat = torch.cat(batches)
+    assert flat.unique().numel() == flat.numel()  # no pair twice in an epoch
+    again = list(grouped_batches(group, 32, 8, 0, "pairs", 0, DistInfo()))
+    assert all(torch.equal(a, b) for a, b in zip(batches, again))  # deterministic
+    other = list(grouped_batches(group, 32, 8, 0, "pairs", 1, DistInfo()))
+    assert not torch.equal(batches[0], other[0])  # another epoch, another order
+    # two ranks split every global batch in halves
+    r0 = list(grouped_batches(group, 32, 8, 0, "pairs", 0, DistInfo(0, 2)))
+    r1 = list(grouped_batches(group, 32, 8, 0, "pairs", 0, DistInfo(1, 2)))
+    assert all(torch.equal(torch.cat([a, b]), g) for a, b, g in zip(r0, r1, batches))
+    assert len(list(grouped_batches(group, 32, 8, 0, "pairs", 0, DistInfo(), n_steps=30))) == 30

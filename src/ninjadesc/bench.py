@@ -171,20 +171,17 @@ class Bench:
             kp = self.attacks(f"kponly:{base}", w, root / "kponly", self.seeds)
             floor = max(float(np.mean([a["ssim"] for a in kp])), mean["ssim"])
             train = self.train_lams(base)
+            cells = {"raw": root / "raw", "kponly": root / "kponly", **{lam: root / lam_name(lam) for lam in self.lams}}
+            seeds_of = {key: self.seeds if key in ("raw", "kponly", head_lam) else self.seeds[:1] for key in cells}
             lam_rows = {}
             for lam in self.lams:
-                run = root / lam_name(lam)
-                seeds = self.seeds if lam == head_lam else self.seeds[:1]
-                self.attacks(str(run), w, run, seeds, floor)
-                u = self.utility(str(run), w, run / "utility")
-                lam_rows[lam] = {"attack": seeds, "utility": u, "train": train[lam]}
+                run = cells[lam]
+                self.attacks(str(run), w, run, seeds_of[lam], floor)
+                lam_rows[lam] = {"utility": self.utility(str(run), w, run / "utility"), "train": train[lam]}
             # every attack of this base now knows the floor; read them back with it
-            cells = {"raw": (root / "raw", self.seeds), "kponly": (root / "kponly", self.seeds)}
-            cells.update({lam: (root / lam_name(lam), seeds) for lam, seeds in
-                          ((lam, r["attack"]) for lam, r in lam_rows.items())})
             loaded = {}
-            for key, (cell, seeds) in cells.items():
-                folders = [cell / attack_folder(s, self.seeds[0]) for s in seeds]
+            for key, cell in cells.items():
+                folders = [cell / attack_folder(s, self.seeds[0]) for s in seeds_of[key]]
                 for f in folders:
                     _record_floor(f, floor)
                 loaded[key] = [load_attack(f) for f in folders]

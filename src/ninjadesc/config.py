@@ -101,6 +101,9 @@ class PairsConf:
     # as a share of the frame radius), the misalignment a detector leaves between two views
     jitter: list[float] = field(default_factory=lambda: [20.0, 0.20, 0.20, 0.20])
     photometric: float = 0.25  # brightness / contrast change amplitude
+    # 0: random batches; k > 0: every batch is made of chunks of k pairs from one photo each, so the
+    # hardest in-batch negatives include look-alikes from the same image (as in whole-image matching)
+    group_size: int = 0
     noise: float = 0.01  # Gaussian noise std on [0, 1] intensities
     phototour_train: str = "liberty"
     phototour_val: str = "notredame"

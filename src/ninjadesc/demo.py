@@ -33,6 +33,7 @@ from ninjadesc.report.figures import match_figure
 from ninjadesc.training.train import main as train_main
 from ninjadesc.utils import environment, resolve_device, seed_everything, write_json
 
+MIN_GAP = 0.02  # below this SSIM gap between raw and keypoints only, "gap closed" means nothing
 ATTACKS = (("raw", "attack_raw"), ("ninjadesc", "attack_ninjadesc"), ("kponly", "attack_kponly"))
 
 
@@ -105,8 +106,12 @@ def summary_table(m: dict[str, Any]) -> str:
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
     gap = m["gap_closed"]
-    lines.append(f"NinjaDesc closes {100 * gap:.0f} % of the raw → keypoints-only gap" if gap is not None else
-                 "raw SIFT leaks no more than keypoints alone here: no gap to close")
+    if gap is None or m["gap_raw_minus_kponly"] < MIN_GAP:
+        lines.append(f"raw {m['base']} leaks hardly more than keypoints alone here (SSIM gap "
+                     f"{m['gap_raw_minus_kponly']:+.3f}): the attackers are too weak to tell")
+    else:
+        lines.append(f"NinjaDesc closes {100 * gap:.0f} % of the raw → keypoints-only SSIM gap "
+                     f"({m['gap_raw_minus_kponly']:.3f})")
     return "\n".join(lines)
 
 

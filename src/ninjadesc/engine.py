@@ -135,6 +135,42 @@ def epoch_batches(n_items: int, batch: int, seed: int, stream: str, epoch: int, 
         sub += 1
 
 
+def grouped_batches(group: torch.Tensor, batch: int, group_size: int, seed: int, stream: str, epoch: int,
+                    d: DistInfo, n_steps: int | None = None) -> Iterator[torch.Tensor]:
+    """Like :func:`epoch_batches`, but every global batch is made of chunks of ``group_size`` items
+    that share a ``group`` (e.g. pairs cut from one photo), so in-batch negatives include hard ones
+    from the same image, as in whole-image matching. Deterministic in (seed, stream, epoch); each
+    rank takes its share of every global batch."""
+    n = group.numel()
+    if n <= 0:
+        raise NinjaError(f"no training items for {stream!r}")
+    if group_size <= 0 or batch % group_size:
+        raise NinjaError(f"the batch ({batch}) must be a multiple of the group size ({group_size})")
+    per_rank = max(1, batch // d.world)
+    steps, sub = 0, 0
+    while True:
+        g = torch.Generator().manual_seed(stable_int(seed, stream, "grouped", epoch, sub) % (2**63))
+        perm = torch.randperm(n, generator=g)
+        rank_of_group = torch.randperm(int(group.max()) + 1, generator=g)[group[perm]]
+        order = perm[torch.argsort(rank_of_group, stable=True)]  # groups contiguous, shuffled inside
+        chunks = [c for c in order.split(group_size) if c.numel() == group_size and
+                  bool((group[c] == group[c[0]]).all())]  # a chunk never straddles two groups
+        chunks = [chunks[i] for i in torch.randperm(len(chunks), generator=g).tolist()]
+        per_batch = batch // group_size
+        n_full = len(chunks) // per_batch
+        if n_full == 0:
+            raise NinjaError(f"too few groups of {group_size} items for a batch of {batch}; lower the group size")
+        for b in range(n_full):
+            if n_steps is not None and steps >= n_steps:
+                return
+            glob = torch.cat(chunks[b * per_batch:(b + 1) * per_batch])
+            yield glob[d.rank * per_rank:(d.rank + 1) * per_rank]
+            steps += 1
+        if n_steps is None:
+            return
+        sub += 1
+
+
 def seed_epoch(seed: int, epoch: int, rank: int) -> None:
     """Reseed the global RNG (dropout) from (seed, epoch, rank) only — the same in every stage, so
     that a stage-3 run with λ = 0 replays stage 1 exactly."""

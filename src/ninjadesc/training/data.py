@@ -26,15 +26,17 @@ from ninjadesc.features.samples import default_cache_dir
 from ninjadesc.utils import NinjaError
 
 log = logging.getLogger("ninjadesc")
-PAIRS_CACHE_VERSION = 2  # 2: negatives drawn by labelled_from_pairs(same_share)
+PAIRS_CACHE_VERSION = 3  # 2: negatives drawn by labelled_from_pairs(same_share); 3: pairs keep their group
 
 
 @dataclass
 class PairDescriptors:
-    """Base descriptors of anchor / positive patches: ``a``, ``p`` ``(N, 128)``."""
+    """Base descriptors of anchor / positive patches: ``a``, ``p`` ``(N, 128)``; ``group`` ``(N,)``
+    the photo / sequence / PhotoTour point each pair came from."""
 
     a: torch.Tensor
     p: torch.Tensor
+    group: torch.Tensor
 
     def __len__(self) -> int:
         return self.a.shape[0]
@@ -90,11 +92,13 @@ def utility_pairs(cfg: Config, base: BaseDescriptor, train_images: ImageSet | No
     kind, arg = _source(cfg)
     pc = cfg.pairs
     seed = cfg.runtime.seed
-    common = {"v": PAIRS_CACHE_VERSION, "base": base.key, "pairs": {k: v for k, v in vars(pc).items()},
+    # the batching of pairs (group_size) does not change the pairs themselves
+    common = {"v": PAIRS_CACHE_VERSION, "base": base.key, "pairs": {k: v for k, v in vars(pc).items()
+                                                                   if k != "group_size"},
               "match_max_side": cfg.images.match_max_side, "keypoints": vars(cfg.keypoints), "seed": seed}
 
     def describe_pairs(pp: PatchPairs) -> dict[str, torch.Tensor]:
-        return {"a": base.describe(pp.a), "p": base.describe(pp.p)}
+        return {"a": base.describe(pp.a), "p": base.describe(pp.p), "group": pp.group}
 
     def describe_labelled(lp: LabelledPairs) -> dict[str, torch.Tensor]:
         return {"x": base.describe(lp.x), "y": base.describe(lp.y), "label": lp.label}
@@ -123,4 +127,5 @@ def utility_pairs(cfg: Config, base: BaseDescriptor, train_images: ImageSet | No
         va = _cached({**common, "split": "val", "images": _images_key(val_images)}, cache_dir,
                      lambda: describe_labelled(labelled_from_pairs(
                          generate_pairs(val_images, cfg, pc.n_val, seed + 1, skip_bad, "val pairs"), seed)))
-    return PairDescriptors(tr["a"], tr["p"]), LabelledDescriptors(va["x"], va["y"], va["label"].bool())
+    return (PairDescriptors(tr["a"], tr["p"], tr["group"]),
+            LabelledDescriptors(va["x"], va["y"], va["label"].bool()))

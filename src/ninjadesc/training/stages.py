@@ -26,7 +26,7 @@ import torch
 import torch.nn as nn
 
 from ninjadesc.config import Config
-from ninjadesc.engine import DistInfo, Stage, epoch_batches, run_stage, unwrap, wrap_ddp
+from ninjadesc.engine import DistInfo, Stage, epoch_batches, grouped_batches, run_stage, unwrap, wrap_ddp
 from ninjadesc.evaluation.image_metrics import batch_metrics, summarise
 from ninjadesc.evaluation.patch_metrics import fpr95, pair_distances
 from ninjadesc.features.samples import SampleSet
@@ -61,6 +61,16 @@ class MultiForward(nn.Module):
         rows = sum(x.shape[0] for x in xs[: self.stats_inputs])
         out = self.net(torch.cat(xs), stats_rows=rows)
         return tuple(out.split([x.shape[0] for x in xs]))
+
+
+def pair_batches(pairs: PairDescriptors, batch: int, cfg: Config, epoch: int, d: DistInfo,
+                 n_steps: int | None = None):
+    """The patch-pair batches of an epoch: random (``pairs.group_size=0``) or made of chunks cut
+    from one photo each. Stage 1 and stage 3 draw from the same stream, so λ = 0 replays stage 1."""
+    gs = cfg.pairs.group_size
+    if gs:
+        return grouped_batches(pairs.group, batch, gs, cfg.runtime.seed, PAIR_STREAM, epoch, d, n_steps)
+    return epoch_batches(len(pairs), batch, cfg.runtime.seed, PAIR_STREAM, epoch, d, n_steps)
 
 
 def validate_fpr95(ninja: NinjaNet, val: LabelledDescriptors) -> float:
@@ -107,7 +117,7 @@ def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescript
 
     def train_epoch(epoch: int) -> dict[str, float]:
         tot = {"loss": 0.0, "fos": 0.0, "sos": 0.0}
-        bar = progress(epoch_batches(len(pairs), sc.batch, seed, PAIR_STREAM, epoch, d), total=n_steps,
+        bar = progress(pair_batches(pairs, sc.batch, cfg, epoch, d), total=n_steps,
                        desc=f"stage 1 utility {epoch + 1}/{sc.epochs}", unit="step")
         steps = 0
         for idx in bar:
@@ -266,10 +276,10 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     def train_epoch(epoch: int) -> dict[str, float]:
         tot = {"util": 0.0, "recon_theta": 0.0, "recon_phi": 0.0}
         k = jc.phi_steps
-        pair_batches = epoch_batches(len(pairs), jc.patch_batch, seed, PAIR_STREAM, epoch, d, jc.steps_per_epoch)
+        pairs_it = pair_batches(pairs, jc.patch_batch, cfg, epoch, d, jc.steps_per_epoch)
         image_batches = epoch_batches(len(train), jc.image_batch, seed, "joint_images", epoch, d,
                                       jc.steps_per_epoch * k)
-        bar = progress(zip(pair_batches, _groups(image_batches, k)), total=jc.steps_per_epoch,
+        bar = progress(zip(pairs_it, _groups(image_batches, k)), total=jc.steps_per_epoch,
                        desc=f"stage 3 joint λ={lam:g} {epoch + 1}/{jc.epochs}", unit="step")
         for i, (pidx, iidxs) in enumerate(bar):
             step = epoch * jc.steps_per_epoch + i
