@@ -48,3 +48,13 @@ def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tm
     assert r.exit_code == 0, r.output
     assert "nothing recomputed" in r.output
     assert before == {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}
+    # a changed attacker budget makes every attack cell stale, and nothing else
+    nets = {p: p.stat().st_mtime_ns for p in out.rglob("ninjanet.safetensors")}
+    utility = (out / "sift" / "lam_2" / "utility" / "metrics.json").stat().st_mtime_ns
+    r = CliRunner().invoke(cli, [*args[:args.index("--lams")], "--lams", "2.0", "--preset", "tiny",
+                                 "--set", "joint_stage.lam=2.0", "--set", "attack.steps=4", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    for cell in ("sift/raw/attack", "sift/kponly/attack", "sift/lam_2/attack", "mean-image/attack"):
+        assert json.loads((out / cell / "metrics.json").read_text())["steps"] == (0 if "mean" in cell else 4), cell
+    assert nets == {p: p.stat().st_mtime_ns for p in out.rglob("ninjanet.safetensors")}
+    assert utility == (out / "sift" / "lam_2" / "utility" / "metrics.json").stat().st_mtime_ns

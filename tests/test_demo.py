@@ -6,7 +6,7 @@ from ninjadesc.cli import cli
 
 
 def test_demo_tiny_tells_the_whole_story(tmp_path):
-    r = CliRunner().invoke(cli, ["demo", "--preset", "tiny", "--out", str(tmp_path / "demo")])
+    r = CliRunner().invoke(cli, ["demo", "--preset", "tiny", "--crops-per-photo", "3", "--out", str(tmp_path / "demo")])
     assert r.exit_code == 0, r.output
     out = tmp_path / "demo"
     m = json.loads((out / "metrics.json").read_text())

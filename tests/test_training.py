@@ -69,15 +69,18 @@ def test_theta_step_moves_theta_only_and_phi_step_moves_phi_only(data):
     assert not _same(p1, _params(phi))
 
 
-def _recon_now(ninja, phi, batch, size):
-    """L_recon of eval-mode Θ through a fixed Φ on one image batch."""
-    from ninjadesc.features.sparse import sparse_map
+def _recon_now(ninja, phi, batch, size, a, p):
+    """L_recon through a fixed Φ of Θ as the Θ-step sees it: training-mode BatchNorm with the
+    statistics of the pairs (a, p), no dropout. (Eval mode would measure the running statistics,
+    which ten steps leave mostly at their initial values, rather than the step's direction.)"""
+    from ninjadesc.training.stages import _theta_maps
 
-    ninja.eval()
+    n = copy.deepcopy(ninja).train()
+    for m in n.modules():
+        if isinstance(m, nn.Dropout):
+            m.eval()
     with torch.no_grad():
-        enc = torch.zeros_like(batch["desc"])
-        enc[batch["valid"]] = ninja(batch["desc"][batch["valid"]])
-        maps, _ = sparse_map(batch["px"], enc, batch["valid"], size)
+        maps, _ = _theta_maps(MultiForward(n), batch["desc"], batch["valid"], batch["px"], size, (a, p))
         return float((phi.eval()(maps) - batch["image"]).abs().mean())
 
 
@@ -93,14 +96,14 @@ def test_theta_steps_at_large_lambda_raise_the_reconstruction_loss(data):
         phi[0].weight.mul_(30)
     batch = data.train[torch.arange(4)]
     a, p = data.pairs.a[:64], data.pairs.p[:64]
-    before = _recon_now(ninja, phi, batch, cfg.images.size)
+    before = _recon_now(ninja, phi, batch, cfg.images.size, a, p)
     after = {}
     for lam in (100.0, -100.0):
         n = copy.deepcopy(ninja)
         opt = torch.optim.Adam(n.parameters(), lr=1e-3)
         for _ in range(10):
             theta_step(n, MultiForward(n), phi, opt, lam, a, p, batch, ReconstructionLoss(None), cfg.images.size)
-        after[lam] = _recon_now(n, phi, batch, cfg.images.size)
+        after[lam] = _recon_now(n, phi, batch, cfg.images.size, a, p)
     assert after[100.0] > before + 0.002, (before, after)
     assert after[-100.0] < before and after[100.0] - after[-100.0] > 0.005, (before, after)
 
@@ -203,6 +206,11 @@ def test_resume_refuses_a_checkpoint_of_other_settings(data, photo_sets, tmp_pat
     other = data.cfg.with_overrides({"joint_stage.lam": 2.0, "joint_stage.epochs": 3})
     with pytest.raises(NinjaError, match="lambda"):
         train_mod.main(other, tr, va, tmp_path / "run", DistInfo(), resume=True)
+    # stage 3 from those stages 1–2: another λ is fine, another NinjaNet width is refused by name
+    train_mod.main(other, tr, va, tmp_path / "lam2", DistInfo(), stages_from=tmp_path / "run")
+    wider = other.with_overrides({"ninja.hidden": 2 * other.ninja.hidden})
+    with pytest.raises(NinjaError, match="ninja.hidden"):
+        train_mod.main(wider, tr, va, tmp_path / "wide", DistInfo(), stages_from=tmp_path / "run")
 
 
 def test_train_cli_writes_the_run_folder(photo_sets, tmp_path):
@@ -318,3 +326,19 @@ def test_grouped_pair_batches_come_in_chunks_of_one_photo():
     r1 = list(grouped_batches(group, 32, 8, 0, "pairs", 0, DistInfo(1, 2)))
     assert all(torch.equal(torch.cat([a, b]), g) for a, b, g in zip(r0, r1, batches))
     assert len(list(grouped_batches(group, 32, 8, 0, "pairs", 0, DistInfo(), n_steps=30))) == 30
+
+
+def test_generated_pairs_come_from_a_random_subset_of_photos(photo_sets):
+    """Where fewer photos than all fill the pairs, they are drawn at random, not the first by name."""
+    from ninjadesc.config import get_preset
+    from ninjadesc.data.pairs import generate_pairs
+
+    images = image_set(photo_sets["train"])
+    cfg = get_preset("tiny").with_overrides({"pairs.per_image": 10})
+    used = set()
+    for seed in range(5):
+        pairs = generate_pairs(images, cfg, 20, seed=seed)
+        groups = set(pairs.group.tolist())
+        assert len(pairs) == 20 and len(groups) == 2, groups
+        used |= groups
+    assert len(used) > 2  # not always photos 0 and 1

@@ -1,15 +1,17 @@
 """``ninjadesc bench``: the λ sweep — the paper's central experiment on whatever data you have.
 
 For each base descriptor, every cell is a sub-folder of OUT; a cell is finished when its
-``metrics.json`` exists, so an interrupted bench resumes where it stopped (and a finished one does
-no work)::
+``metrics.json`` exists under this protocol version and its ``config.yaml`` agrees with the bench's
+on every setting the cell depends on (else it is recomputed, with a warning), so an interrupted
+bench resumes where it stopped (and a finished one does no work)::
 
     OUT/mean-image/attack/          the mean training image (no descriptors at all)
     OUT/<base>/raw/attack/          a fresh attacker on the raw base descriptor
     OUT/<base>/raw/utility/         its utility
     OUT/<base>/kponly/attack/       keypoint positions only
     OUT/<base>/stages12/            training stages 1 and 2, once per base (they do not depend on λ)
-    OUT/<base>/lam_<λ>/             stage 3 from the shared stage-2 state (a full run folder)
+    OUT/<base>/lam_<λ>/             stage 3 from the shared stage-2 state (a full run folder; λ = 0 is
+                                    stage 1 alone, with no joint stage)
     OUT/<base>/lam_<λ>/attack/      a fresh attacker on that NinjaDesc, same budget as the raw one
     OUT/<base>/lam_<λ>/utility/     its utility
 
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -32,14 +35,14 @@ from typing import Any
 import numpy as np
 
 from ninjadesc import PROTOCOL_VERSION
-from ninjadesc.config import Config
+from ninjadesc.config import Config, config_difference
 from ninjadesc.data.images import ImageSet
 from ninjadesc.engine import DistInfo
 from ninjadesc.evaluation.attack import load_attack, run_attack
 from ninjadesc.evaluation.spec import resolve
 from ninjadesc.evaluation.stats import mean_ci, paired_privacy, seed_mean
 from ninjadesc.evaluation.utility import UtilityData, evaluate_utility
-from ninjadesc.training.train import prepare, train_stage_3, train_stages_12
+from ninjadesc.training.train import STAGES12_SECTIONS, prepare, train_stage_3, train_stages_12
 from ninjadesc.utils import environment, read_json, write_json
 
 log = logging.getLogger("ninjadesc")
@@ -47,6 +50,12 @@ log = logging.getLogger("ninjadesc")
 
 def lam_name(lam: float) -> str:
     return f"lam_{lam:g}"
+
+
+def lam_config(cfg: Config, lam: float) -> Config:
+    """A λ cell's config. λ = 0 is stage 1 alone: a joint stage without the adversary's term
+    would only continue stage 1 at a lower rate, at the cost of a full joint stage."""
+    return cfg.with_overrides({"joint_stage.lam": lam, **({"joint_stage.epochs": 0} if lam == 0 else {})})
 
 
 class Bench:
@@ -67,15 +76,18 @@ class Bench:
                         "get the extra seeds", cfg.joint_stage.lam)
 
     # ------------------------------------------------------------------ cells
-    def _cell(self, folder: Path, what: str, fn) -> dict[str, Any]:
+    def _cell(self, folder: Path, what: str, fn, cfg: Config, sections: tuple[str, ...],
+              seed: int | None = None) -> dict[str, Any]:
         done = folder / "metrics.json"
         if done.is_file():
             m = read_json(done)
-            if m.get("protocol") == PROTOCOL_VERSION:
+            why = _stale(folder, m, cfg, sections, seed)
+            if why is None:
                 log.info("bench: %s done, skipping", what)
                 return m
-            log.warning("bench: %s was measured under protocol %s, not %s: recomputing", what, m.get("protocol"),
-                        PROTOCOL_VERSION)
+            log.warning("bench: %s is stale (%s): recomputing; the old results are in %s.stale", what, why,
+                        folder.name)
+            _retire(folder)
         log.info("bench: %s", what)
         self.did_work = True
         return fn()
@@ -93,7 +105,8 @@ class Bench:
                               self.d, seed=seed, cache_dir=self.cache_dir, resume=True, skip_bad=self.skip_bad,
                               floor_ssim=floor)
 
-        return self._cell(folder, f"attack {spec}" + (f" (seed {seed})" if seed is not None else ""), fn)
+        return self._cell(folder, f"attack {spec}" + (f" (seed {seed})" if seed is not None else ""), fn,
+                          self.cfg, ATTACK_SECTIONS, self.cfg.runtime.seed if seed is None else seed)
 
     def attacks(self, spec: str, weights: str | None, cell: Path, seeds: list[int],
                 floor: float | None = None) -> list[dict[str, Any]]:
@@ -103,11 +116,20 @@ class Bench:
     def utility(self, spec: str, weights: str | None, folder: Path) -> dict[str, Any]:
         def fn():
             m = evaluate_utility(resolve(spec, weights), self.utility_data())
+            m["sequences"] = self.utility_data().sequences_dir  # as `ninjadesc utility` records them
             folder.mkdir(parents=True, exist_ok=True)
+            self.cfg.save(folder / "config.yaml")
             write_json(folder / "metrics.json", m)
             return m
 
-        return self._cell(folder, f"utility {spec}", fn)
+        m = self._cell(folder, f"utility {spec}", fn, self.cfg, UTILITY_SECTIONS)
+        here = ", ".join(str(p) for p in self.sequences)
+        if m.get("sequences", here) != here:
+            log.warning("bench: utility %s was measured on %s: recomputing", spec, m["sequences"])
+            self.did_work = True
+            _retire(folder)
+            m = fn()
+        return m
 
     def base_cfg(self, base: str) -> Config:
         return self.cfg.with_overrides({"base": base, "base_weights": self.weights.get(base)})
@@ -116,20 +138,24 @@ class Bench:
         """Stages 1–2 once, then stage 3 for every λ missing (all from the same stage-2 state)."""
         cfg = self.base_cfg(base)
         root = self.out / base
-        todo = [lam for lam in self.lams if not _current(root / lam_name(lam) / "metrics.json")]
+        todo = [lam for lam in self.lams if not _current(root / lam_name(lam) / "metrics.json")
+                or _stale(root / lam_name(lam), None, lam_config(cfg, lam), LAM_SECTIONS)]
         results = {lam: read_json(root / lam_name(lam) / "metrics.json") for lam in self.lams if lam not in todo}
         if not todo:
             return results
         self.did_work = True
         data = prepare(cfg, self.images["train"], self.images["val"], self.d, self.cache_dir, self.skip_bad)
         s12 = root / "stages12"
-        if _current(s12 / "stages12.json"):
+        if _current(s12 / "stages12.json") and _stale(s12, None, cfg, (*STAGES12_SECTIONS, "runtime.seed")) is None:
             from ninjadesc.training.train import load_stages_12
 
             theta0, phi0 = load_stages_12(data, s12)
             r12 = read_json(s12 / "stages12.json")
         else:
             if self.d.is_main:
+                if (s12 / "stages12.json").is_file():  # finished with other settings: start afresh
+                    _retire(s12)
+                s12.mkdir(parents=True, exist_ok=True)
                 cfg.save(s12 / "config.yaml")
             theta0, phi0, r12 = train_stages_12(data, s12, self.d, resume=True)
             r12["protocol"] = PROTOCOL_VERSION
@@ -138,10 +164,13 @@ class Bench:
         for lam in todo:
             t0 = time.perf_counter()
             run = root / lam_name(lam)
-            lcfg = cfg.with_overrides({"joint_stage.lam": lam})
+            lcfg = lam_config(cfg, lam)
             data.cfg = lcfg
             theta, phi = copy.deepcopy(theta0), copy.deepcopy(phi0)
             if self.d.is_main:
+                if (run / "metrics.json").is_file():  # finished but stale: it and its attacks start afresh
+                    log.warning("bench: %s is stale: retrained; the old run is in %s.stale", run, run.name)
+                    _retire(run)
                 run.mkdir(parents=True, exist_ok=True)
                 lcfg.save(run / "config.yaml")
             r3 = train_stage_3(data, theta, phi, run, self.d, resume=True)
@@ -206,6 +235,33 @@ def _current(file: Path) -> bool:
     return file.is_file() and read_json(file).get("protocol") == PROTOCOL_VERSION
 
 
+# the config sections each kind of cell depends on (runtime threads / device / amp only change speed)
+ATTACK_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "recon", "attack")
+UTILITY_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "eval")
+LAM_SECTIONS = ("preset", *STAGES12_SECTIONS, "joint_stage", "runtime.seed")
+
+
+def _stale(folder: Path, metrics: dict[str, Any] | None, cfg: Config, sections: tuple[str, ...],
+           seed: int | None = None) -> str | None:
+    """Why a finished cell cannot be reused (None: it can): another protocol, seed or setting."""
+    if metrics is not None and metrics.get("protocol") != PROTOCOL_VERSION:
+        return f"measured under protocol {metrics.get('protocol')}, not {PROTOCOL_VERSION}"
+    if seed is not None and metrics is not None and metrics.get("seed", seed) != seed:
+        return f"attacker seed {metrics.get('seed')}, not {seed}"
+    if not (folder / "config.yaml").is_file():
+        return "no config.yaml beside its results"
+    return config_difference(Config.load(folder / "config.yaml"), cfg, sections)
+
+
+def _retire(folder: Path) -> None:
+    """Move a stale cell (results and the attacker checkpoints a resume would pick up) to ``<folder>.stale``."""
+    if folder.exists():
+        old = folder.with_name(folder.name + ".stale")
+        if old.exists():
+            shutil.rmtree(old)
+        folder.replace(old)
+
+
 def attack_folder(seed: int, base_seed: int) -> str:
     return "attack" if seed == base_seed else f"attack_seed{seed}"
 
@@ -224,6 +280,8 @@ UTILITY_KEYS = ("verification_map", "matching_map", "retrieval_map")
 def _selected(stage: dict[str, Any]) -> dict[str, Any]:
     """The history row of the epoch a stage selected (its best), not simply its last."""
     hist = stage["history"]
+    if not hist:  # a λ = 0 cell has no joint stage
+        return {}
     best = stage.get("best_epoch", len(hist) - 1)
     return next((h for h in hist if h["epoch"] == best), hist[-1])
 

@@ -216,11 +216,13 @@ def train(images_all, split, skip_bad_images, train_images, val_images, base, we
 @click.option("--out", default="ninjadesc-demo", show_default=True, type=click.Path(file_okay=False))
 @click.option("--preset", type=click.Choice(PRESETS), default="demo", show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
-def demo(out, preset, overrides) -> None:
+@click.option("--crops-per-photo", type=click.IntRange(1), default=None,
+              help="random training views per training photo (default: the demo's, 24)")
+def demo(out, preset, overrides, crops_per_photo) -> None:
     """The whole method on photographs that ship with the installed packages: no download, minutes."""
-    from ninjadesc.demo import run_demo, summary_table
+    from ninjadesc.demo import CROPS_PER_PHOTO, run_demo, summary_table
 
-    m = run_demo(Path(out), preset, list(overrides))
+    m = run_demo(Path(out), preset, list(overrides), crops_per_photo=crops_per_photo or CROPS_PER_PHOTO)
     click.echo(f"demo finished in {m['wall_s']:.0f} s on {m['attack_raw']['n_images']} held-out photos\n")
     click.echo(summary_table(m) + "\n")
     for k, v in m["figures"].items():

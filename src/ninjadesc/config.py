@@ -241,6 +241,22 @@ class Config:
         return self.images.size / self.images.detect_size
 
 
+def config_difference(have: Config, want: Config, sections: tuple[str, ...]) -> str | None:
+    """The first setting under ``sections`` (``"images"``, ``"runtime.seed"``, …) where two
+    configs differ, as a sentence; None where they agree."""
+    h_all, w_all = have.to_dict(), want.to_dict()
+    for section in sections:
+        h, w = h_all, w_all
+        for part in section.split("."):
+            h, w = h.get(part) if isinstance(h, dict) else None, w.get(part) if isinstance(w, dict) else None
+        if h != w:
+            if isinstance(h, dict) and isinstance(w, dict):
+                key = next(k for k in {**h, **w} if h.get(k) != w.get(k))
+                return f"{section}.{key} is {h.get(key)!r} there, {w.get(key)!r} here"
+            return f"{section} is {h!r} there, {w!r} here"
+    return None
+
+
 # --------------------------------------------------------------------------- presets
 # Each preset is a set of overrides on top of the paper defaults (DESIGN §4).
 _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
@@ -267,6 +283,11 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # 1,000 steps for stage 2 (Φ's initialisation; every fresh attacker has its own budget below)
         "inversion_stage.epochs": 4,
         "inversion_stage.steps_per_epoch": 250,
+        # the recipe chosen on validation (docs/frontier.md): an identity-initialised residual NinjaNet
+        # keeps 90 % of raw MMA@3 after stage 1 where the paper's plain MLP keeps 71 %, and λ = 10
+        # (λ ≤ 1 hardly moves privacy at this scale: L_recon is ~0.15 against an SOS loss of ~1)
+        "ninja.residual": True,
+        "joint_stage.lam": 10.0,
         # a 1,000-step joint stage instead of the paper's 20 epochs: larger rates, Φ's as in stage 2
         "joint_stage.lr": 1e-4,
         "joint_stage.lr_sift": 1e-4,
@@ -296,13 +317,14 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "keypoints.max_keypoints": 100,
         "keypoints.match_max_keypoints": 300,
         "inversion.widths": [16, 32, 64, 64],
-        "recon.perceptual": "efficientnet-lite0",
-        "recon.perceptual_weight": 0.003,  # Lite0 feature MSE is ~300× the MAE at the start
+        # MAE only: EfficientNet-Lite0's term more than doubled stages 2–3 on two cores
+        "recon.perceptual": "none",
         "pairs.n_train": 8_000,
         "pairs.n_val": 1_000,
         "pairs.per_image": 300,
         "utility_stage.epochs": 10,
         "utility_stage.batch": 512,
+        "utility_stage.lr": 1e-3,  # at 1e-2 the validation FPR95 ended at 0.85 (best 0.51); here 0.09–0.2
         "inversion_stage.lr": 1e-3,
         "inversion_stage.batch": 8,
         "inversion_stage.epochs": 4,
@@ -317,7 +339,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "attack.widths": [16, 32, 64, 64],
         "attack.lr": 1e-3,
         "attack.batch": 8,
-        "attack.steps": 400,
+        "attack.steps": 600,
         "attack.val_every": 100,
         "attack.n_figure": 3,
     },

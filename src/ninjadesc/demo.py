@@ -16,6 +16,7 @@ embeds both figures).
 from __future__ import annotations
 
 import html
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -31,20 +32,24 @@ from ninjadesc.evaluation.spec import Descriptor, features_for_image, resolve
 from ninjadesc.report.attacks import comparison_grid
 from ninjadesc.report.figures import match_figure
 from ninjadesc.training.train import main as train_main
-from ninjadesc.utils import environment, resolve_device, seed_everything, write_json
+from ninjadesc.utils import environment, read_json, resolve_device, seed_everything, write_json
 
 MIN_GAP = 0.02  # below this SSIM gap between raw and keypoints only, "gap closed" means nothing
 ATTACKS = (("raw", "attack_raw"), ("ninjadesc", "attack_ninjadesc"), ("kponly", "attack_kponly"))
 
 
+CROPS_PER_PHOTO = 24  # random training views per training photo: material for the attackers
+
+
 def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None,
-             cache_dir: str | Path | None = None) -> dict[str, Any]:
+             cache_dir: str | Path | None = None, crops_per_photo: int = CROPS_PER_PHOTO) -> dict[str, Any]:
     t0 = time.perf_counter()
     out = Path(out)
     cfg = get_preset(preset).with_overrides(list(overrides or []))
     seed_everything(cfg.runtime.seed)
     d = DistInfo(0, 1, resolve_device(cfg.runtime.device))
-    folders = write_demo_images(out / "data", seed=cfg.runtime.seed)
+    _fresh_data(out / "data", cfg, crops_per_photo)
+    folders = write_demo_images(out / "data", crops_per_photo, seed=cfg.runtime.seed)
     pairs_dir = write_demo_pairs(folders["test"], out / "data" / "pairs", cfg, cfg.runtime.seed)
     sets = {k: image_set(v) for k, v in folders.items()}
     cache = cache_dir if cache_dir is not None else out / "cache"
@@ -93,6 +98,22 @@ def _matches(path: Path, seq, descriptors: dict[str, Descriptor], cfg) -> None:
         correct = (warp_points(xy1, seq.H[1]) - xy2).norm(dim=1) <= 3
         panels.append({"title": title, "img1": img1, "img2": img2, "xy1": xy1, "xy2": xy2, "correct": correct})
     match_figure(panels, path)
+
+
+DATA_VERSION = 2  # 2: six held-out photos, random-crop training views, pairs with known homographies
+
+
+def _fresh_data(folder: Path, cfg, crops_per_photo: int) -> None:
+    """The demo's photo folders are written once and reused; a rerun with another seed, pair
+    settings or data version into the same OUT starts them afresh (they are generated, not yours)."""
+    want = {"version": DATA_VERSION, "seed": cfg.runtime.seed, "crops_per_photo": crops_per_photo,
+            "match_max_side": cfg.images.match_max_side,
+            "pairs": cfg.to_dict()["pairs"]}
+    manifest = folder / "manifest.json"
+    if folder.exists() and (not manifest.is_file() or read_json(manifest) != want):
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(manifest, want)
 
 
 def summary_table(m: dict[str, Any]) -> str:

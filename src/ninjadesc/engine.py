@@ -153,8 +153,9 @@ def grouped_batches(group: torch.Tensor, batch: int, group_size: int, seed: int,
         perm = torch.randperm(n, generator=g)
         rank_of_group = torch.randperm(int(group.max()) + 1, generator=g)[group[perm]]
         order = perm[torch.argsort(rank_of_group, stable=True)]  # groups contiguous, shuffled inside
-        chunks = [c for c in order.split(group_size) if c.numel() == group_size and
-                  bool((group[c] == group[c[0]]).all())]  # a chunk never straddles two groups
+        sizes = torch.bincount(group[order], minlength=int(group.max()) + 1)[group[order].unique_consecutive()]
+        # chunks cut inside each group, so none straddles two (each group's remainder waits for the next epoch)
+        chunks = [c for run in order.split(sizes.tolist()) for c in run.split(group_size) if c.numel() == group_size]
         chunks = [chunks[i] for i in torch.randperm(len(chunks), generator=g).tolist()]
         per_batch = batch // group_size
         n_full = len(chunks) // per_batch

@@ -126,7 +126,10 @@ def pairs_from_image(gray: torch.Tensor, cfg: Config, n: int,
 
 def generate_pairs(images: ImageSet, cfg: Config, n_pairs: int, seed: int, skip_bad: bool = False,
                    desc: str = "pairs") -> PatchPairs:
-    """Cut ``n_pairs`` pairs from the photos of ``images`` (cycling over them with fresh warps)."""
+    """Cut ``n_pairs`` pairs from the photos of ``images`` (cycling over them with fresh warps).
+
+    The photos are visited in a seeded random order (each gives at most ``pairs.per_image`` per
+    round), so when fewer than all are needed they are a random subset, not the first by name."""
     if n_pairs <= 0:
         raise NinjaError("the number of pairs must be positive")
     pc = cfg.pairs
@@ -134,9 +137,11 @@ def generate_pairs(images: ImageSet, cfg: Config, n_pairs: int, seed: int, skip_
     total, rounds = 0, 0
     grays: dict[int, torch.Tensor] = {}
     bar = progress(total=n_pairs, desc=desc, unit="pair")
+    order = torch.randperm(len(images.paths), generator=make_generator(seed, "pairs-order")).tolist()
     while total < n_pairs:
         produced = 0
-        for i, path in enumerate(images.paths):
+        for i in order:
+            path = images.paths[i]
             if total >= n_pairs:
                 break
             if i not in grays:

@@ -63,7 +63,7 @@ def _uint8(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a if a.dtype == np.uint8 else a.astype(np.uint8))
 
 
-def write_demo_images(folder: str | Path, crops_per_photo: int = 24, seed: int = 0) -> dict[str, Path]:
+def write_demo_images(folder: str | Path, crops_per_photo: int, seed: int = 0) -> dict[str, Path]:
     """Write the embedded photographs as PNG files; returns the split folders."""
     folder = Path(folder)
     out = {}

@@ -71,11 +71,13 @@ def provenance(descriptor: Descriptor, cfg: Config, train: ImageSet, val: ImageS
     return {"descriptor": descriptor.spec, "base_key": descriptor.base.key if descriptor.base is not None else "",
             "preset": cfg.preset, "train_fingerprint": train.fingerprint(), "val_fingerprint": val.fingerprint(),
             "arch": budget.arch, "widths": list(budget.widths), "steps": budget.steps, "lr": budget.lr,
-            "lr_schedule": budget.schedule, "batch": budget.batch}
+            "lr_schedule": budget.schedule, "batch": budget.batch, "perceptual": cfg.recon.perceptual,
+            "perceptual_weight": cfg.recon.perceptual_weight, "flip": cfg.images.flip,
+            "val_every": cfg.attack.val_every}
 
 
 PROVENANCE_MUST_MATCH = ("descriptor", "base_key", "preset", "train_fingerprint", "val_fingerprint", "arch", "widths",
-                         "steps", "lr", "lr_schedule", "batch")
+                         "steps", "lr", "lr_schedule", "batch", "perceptual", "perceptual_weight", "flip", "val_every")
 
 
 def check_provenance(file: Path, have: dict[str, str], want: dict[str, Any]) -> None:

@@ -26,7 +26,8 @@ from ninjadesc.features.samples import default_cache_dir
 from ninjadesc.utils import NinjaError
 
 log = logging.getLogger("ninjadesc")
-PAIRS_CACHE_VERSION = 3  # 2: negatives drawn by labelled_from_pairs(same_share); 3: pairs keep their group
+PAIRS_CACHE_VERSION = 4  # 2: negatives drawn by labelled_from_pairs(same_share); 3: pairs keep their group;
+# 4: the photos are visited in a seeded random order
 
 
 @dataclass

@@ -68,6 +68,10 @@ def pair_batches(pairs: PairDescriptors, batch: int, cfg: Config, epoch: int, d:
     """The patch-pair batches of an epoch: random (``pairs.group_size=0``) or made of chunks cut
     from one photo each. Stage 1 and stage 3 draw from the same stream, so λ = 0 replays stage 1."""
     gs = cfg.pairs.group_size
+    if gs and cfg.pairs.source == "phototour":
+        # a PhotoTour group is one 3D point: a chunk of it would hold only matching patches
+        raise NinjaError("pairs.group_size needs pairs cut from photos (pairs.source=generated); "
+                         "set pairs.group_size=0 for PhotoTour")
     if gs:
         return grouped_batches(pairs.group, batch, gs, cfg.runtime.seed, PAIR_STREAM, epoch, d, n_steps)
     return epoch_batches(len(pairs), batch, cfg.runtime.seed, PAIR_STREAM, epoch, d, n_steps)

@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 
 from ninjadesc import PROTOCOL_VERSION
-from ninjadesc.config import Config
+from ninjadesc.config import Config, config_difference
 from ninjadesc.data.images import ImageSet
 from ninjadesc.engine import DistInfo, load_weights, save_weights
 from ninjadesc.inverter import recon_loss_from_config
@@ -93,15 +93,25 @@ def train_stages_12(data: TrainData, folder: Path, d: DistInfo, resume: bool = F
     return ninja, phi, {"stage1_utility": r1, "stage2_inversion": r2}
 
 
+# the settings stages 1–2 depend on (not stage 3's, nor the runtime's; another seed for stage 3 is fine)
+STAGES12_SECTIONS = ("base", "base_weights", "images", "keypoints", "ninja", "inversion", "recon", "pairs",
+                     "utility_stage", "inversion_stage")
+
+
 def load_stages_12(data: TrainData, folder: Path) -> tuple[NinjaNet, nn.Module]:
     """Θ and Φ as selected by stages 1 and 2 in ``folder`` (a run folder or a bench ``stages12``);
-    refuses stages trained on another base or preset."""
+    refuses stages trained on another base, preset or stage-1–2 settings."""
     cfg = data.cfg
     folder = Path(folder)
     files = [folder / "stage1_utility" / "best.safetensors", folder / "stage2_inversion" / "best.safetensors"]
     if not all(f.is_file() for f in files):
         raise NinjaError(f"{folder} holds no finished stages 1–2 (expected {files[0].relative_to(folder)} and "
                          f"{files[1].relative_to(folder)})")
+    if (folder / "config.yaml").is_file():
+        why = config_difference(Config.load(folder / "config.yaml"), cfg, STAGES12_SECTIONS)
+        if why is not None:
+            raise NinjaError(f"{folder} trained stages 1–2 with other settings ({why}); train stages 1–2 for "
+                             f"these settings or start stage 3 from a matching folder")
     ninja = NinjaNet.from_conf(cfg.ninja)
     phi = build_inversion(cfg.inversion.arch, cfg.ninja.dim, cfg.inversion.widths, cfg.inversion.pretrained,
                           cfg.inversion.weights)
@@ -110,7 +120,7 @@ def load_stages_12(data: TrainData, folder: Path) -> tuple[NinjaNet, nn.Module]:
         for key, want in _metadata(data).items():
             want = want if isinstance(want, str) else json.dumps(want)
             if meta.get(key) != want:
-                raise NinjaError(f"{f} was trained with {key}={meta[key]}, this run uses {want}; train stages 1–2 "
+                raise NinjaError(f"{f} was trained with {key}={meta.get(key)}, this run uses {want}; train stages 1–2 "
                                  f"for these settings or start stage 3 from a matching folder")
     return ninja, phi
 
