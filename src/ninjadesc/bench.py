@@ -77,11 +77,11 @@ class Bench:
 
     # ------------------------------------------------------------------ cells
     def _cell(self, folder: Path, what: str, fn, cfg: Config, sections: tuple[str, ...],
-              seed: int | None = None) -> dict[str, Any]:
+              expect: dict[str, Any] | None = None) -> dict[str, Any]:
         done = folder / "metrics.json"
         if done.is_file():
             m = read_json(done)
-            why = _stale(folder, m, cfg, sections, seed)
+            why = _stale(folder, m, cfg, sections, expect)
             if why is None:
                 log.info("bench: %s done, skipping", what)
                 return m
@@ -106,7 +106,7 @@ class Bench:
                               floor_ssim=floor)
 
         return self._cell(folder, f"attack {spec}" + (f" (seed {seed})" if seed is not None else ""), fn,
-                          self.cfg, ATTACK_SECTIONS, self.cfg.runtime.seed if seed is None else seed)
+                          self.cfg, ATTACK_SECTIONS, {"seed": self.cfg.runtime.seed if seed is None else seed})
 
     def attacks(self, spec: str, weights: str | None, cell: Path, seeds: list[int],
                 floor: float | None = None) -> list[dict[str, Any]]:
@@ -114,22 +114,16 @@ class Bench:
         return [self.attack(spec, weights, cell / attack_folder(s, self.seeds[0]), floor, s) for s in seeds]
 
     def utility(self, spec: str, weights: str | None, folder: Path) -> dict[str, Any]:
+        sequences = ", ".join(str(p) for p in self.sequences)  # as `ninjadesc utility` records them
+
         def fn():
-            m = evaluate_utility(resolve(spec, weights), self.utility_data())
-            m["sequences"] = self.utility_data().sequences_dir  # as `ninjadesc utility` records them
+            m = {**evaluate_utility(resolve(spec, weights), self.utility_data()), "sequences": sequences}
             folder.mkdir(parents=True, exist_ok=True)
             self.cfg.save(folder / "config.yaml")
             write_json(folder / "metrics.json", m)
             return m
 
-        m = self._cell(folder, f"utility {spec}", fn, self.cfg, UTILITY_SECTIONS)
-        here = ", ".join(str(p) for p in self.sequences)
-        if m.get("sequences", here) != here:
-            log.warning("bench: utility %s was measured on %s: recomputing", spec, m["sequences"])
-            self.did_work = True
-            _retire(folder)
-            m = fn()
-        return m
+        return self._cell(folder, f"utility {spec}", fn, self.cfg, UTILITY_SECTIONS, {"sequences": sequences})
 
     def base_cfg(self, base: str) -> Config:
         return self.cfg.with_overrides({"base": base, "base_weights": self.weights.get(base)})
@@ -138,15 +132,15 @@ class Bench:
         """Stages 1–2 once, then stage 3 for every λ missing (all from the same stage-2 state)."""
         cfg = self.base_cfg(base)
         root = self.out / base
-        todo = [lam for lam in self.lams if not _current(root / lam_name(lam) / "metrics.json")
-                or _stale(root / lam_name(lam), None, lam_config(cfg, lam), LAM_SECTIONS)]
+        todo = [lam for lam in self.lams
+                if not _reusable(root / lam_name(lam), "metrics.json", lam_config(cfg, lam), LAM_SECTIONS)]
         results = {lam: read_json(root / lam_name(lam) / "metrics.json") for lam in self.lams if lam not in todo}
         if not todo:
             return results
         self.did_work = True
         data = prepare(cfg, self.images["train"], self.images["val"], self.d, self.cache_dir, self.skip_bad)
         s12 = root / "stages12"
-        if _current(s12 / "stages12.json") and _stale(s12, None, cfg, (*STAGES12_SECTIONS, "runtime.seed")) is None:
+        if _reusable(s12, "stages12.json", cfg, (*STAGES12_SECTIONS, "runtime.seed")):
             from ninjadesc.training.train import load_stages_12
 
             theta0, phi0 = load_stages_12(data, s12)
@@ -230,27 +224,30 @@ class Bench:
         return results
 
 
-def _current(file: Path) -> bool:
-    """A finished cell of this protocol version."""
-    return file.is_file() and read_json(file).get("protocol") == PROTOCOL_VERSION
-
-
 # the config sections each kind of cell depends on (runtime threads / device / amp only change speed)
 ATTACK_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "recon", "attack")
 UTILITY_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "eval")
 LAM_SECTIONS = ("preset", *STAGES12_SECTIONS, "joint_stage", "runtime.seed")
 
 
-def _stale(folder: Path, metrics: dict[str, Any] | None, cfg: Config, sections: tuple[str, ...],
-           seed: int | None = None) -> str | None:
-    """Why a finished cell cannot be reused (None: it can): another protocol, seed or setting."""
-    if metrics is not None and metrics.get("protocol") != PROTOCOL_VERSION:
+def _stale(folder: Path, metrics: dict[str, Any], cfg: Config, sections: tuple[str, ...],
+           expect: dict[str, Any] | None = None) -> str | None:
+    """Why a finished cell cannot be reused (None: it can): another protocol, another value of a
+    result key in ``expect`` (the attacker seed, the sequences; absent keys pass), or another setting."""
+    if metrics.get("protocol") != PROTOCOL_VERSION:
         return f"measured under protocol {metrics.get('protocol')}, not {PROTOCOL_VERSION}"
-    if seed is not None and metrics is not None and metrics.get("seed", seed) != seed:
-        return f"attacker seed {metrics.get('seed')}, not {seed}"
+    for key, want in (expect or {}).items():
+        if metrics.get(key, want) != want:
+            return f"{key} {metrics[key]!r}, not {want!r}"
     if not (folder / "config.yaml").is_file():
         return "no config.yaml beside its results"
     return config_difference(Config.load(folder / "config.yaml"), cfg, sections)
+
+
+def _reusable(folder: Path, results: str, cfg: Config, sections: tuple[str, ...]) -> bool:
+    """``folder/results`` exists and nothing makes it stale."""
+    f = folder / results
+    return f.is_file() and _stale(folder, read_json(f), cfg, sections) is None
 
 
 def _retire(folder: Path) -> None:

@@ -217,7 +217,7 @@ def train(images_all, split, skip_bad_images, train_images, val_images, base, we
 @click.option("--preset", type=click.Choice(PRESETS), default="demo", show_default=True)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
 @click.option("--crops-per-photo", type=click.IntRange(1), default=None,
-              help="random training views per training photo (default: the demo's, 24)")
+              help="random training views per training photo (default: the demo's own)")
 def demo(out, preset, overrides, crops_per_photo) -> None:
     """The whole method on photographs that ship with the installed packages: no download, minutes."""
     from ninjadesc.demo import CROPS_PER_PHOTO, run_demo, summary_table

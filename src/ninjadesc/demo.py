@@ -27,7 +27,7 @@ from ninjadesc.data.sequences import read_sequences
 from ninjadesc.data.skimage_photos import SOURCES, write_demo_images, write_demo_pairs
 from ninjadesc.engine import DistInfo
 from ninjadesc.evaluation.attack import run_attack
-from ninjadesc.evaluation.mma import evaluate_mma, mutual_nn, to_native, warp_points
+from ninjadesc.evaluation.mma import evaluate_mma, match_errors, mutual_nn, to_native
 from ninjadesc.evaluation.spec import Descriptor, features_for_image, resolve
 from ninjadesc.report.attacks import comparison_grid
 from ninjadesc.report.figures import match_figure
@@ -36,9 +36,8 @@ from ninjadesc.utils import environment, read_json, resolve_device, seed_everyth
 
 MIN_GAP = 0.02  # below this SSIM gap between raw and keypoints only, "gap closed" means nothing
 ATTACKS = (("raw", "attack_raw"), ("ninjadesc", "attack_ninjadesc"), ("kponly", "attack_kponly"))
-
-
 CROPS_PER_PHOTO = 24  # random training views per training photo: material for the attackers
+DATA_VERSION = 2  # of OUT/data: 2 = six held-out photos, random-crop training views, pairs with known homographies
 
 
 def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None,
@@ -94,13 +93,11 @@ def _matches(path: Path, seq, descriptors: dict[str, Descriptor], cfg) -> None:
         kp1, d1, s1 = features_for_image(desc, "1", img1, cfg)
         kp2, d2, s2 = features_for_image(desc, "2", img2, cfg)
         m = mutual_nn(d1, d2)
-        xy1, xy2 = to_native(kp1.xy, s1)[m[:, 0]], to_native(kp2.xy, s2)[m[:, 1]]
-        correct = (warp_points(xy1, seq.H[1]) - xy2).norm(dim=1) <= 3
-        panels.append({"title": title, "img1": img1, "img2": img2, "xy1": xy1, "xy2": xy2, "correct": correct})
+        xy1, xy2 = to_native(kp1.xy, s1), to_native(kp2.xy, s2)
+        correct = match_errors(xy1, xy2, m, seq.H[1]) <= 3
+        panels.append({"title": title, "img1": img1, "img2": img2, "xy1": xy1[m[:, 0]], "xy2": xy2[m[:, 1]],
+                       "correct": correct})
     match_figure(panels, path)
-
-
-DATA_VERSION = 2  # 2: six held-out photos, random-crop training views, pairs with known homographies
 
 
 def _fresh_data(folder: Path, cfg, crops_per_photo: int) -> None:

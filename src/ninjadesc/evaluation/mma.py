@@ -44,12 +44,17 @@ def warp_points(xy: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
     return h[:, :2] / h[:, 2:]
 
 
+def match_errors(xy1: torch.Tensor, xy2: torch.Tensor, matches: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
+    """Reprojection error ``(M,)`` (float64, pixels of image 2) of each match ``(M, 2)`` under ``H``."""
+    return (warp_points(xy1[matches[:, 0]], H) - xy2[matches[:, 1]].double()).norm(dim=1)
+
+
 def pair_accuracy(xy1: torch.Tensor, xy2: torch.Tensor, matches: torch.Tensor, H: torch.Tensor,
                   thresholds: list[int]) -> list[float]:
     """Share of matches within each threshold (0 for every threshold when there is no match)."""
     if matches.shape[0] == 0:
         return [0.0 for _ in thresholds]
-    err = (warp_points(xy1[matches[:, 0]], H) - xy2[matches[:, 1]].double()).norm(dim=1)
+    err = match_errors(xy1, xy2, matches, H)
     return [float((err <= t).float().mean()) for t in thresholds]
 
 
