@@ -126,20 +126,35 @@ def config_cmd(cfg: Config) -> None:
 # --------------------------------------------------------------------------- extract / convert
 @cli.command()
 @click.option("--images", required=True, type=click.Path(), help="folder of images")
-@click.option("--base", required=True, help="base descriptor: sift, hardnet, sosnet, tfeat, hynet, hardtfeat")
+@click.option("--base", default=None, help="base descriptor: sift, hardnet, sosnet, tfeat, hynet, hardtfeat")
+@click.option("--run", "run_dir", default=None, type=click.Path(file_okay=False),
+              help="a training run folder: write its NinjaDesc (the base is the run's)")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the base")
 @click.option("--detector", type=click.Choice(["harris", "dog"]), default=None,
               help="keypoint detector (default: the preset's match detector)")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write (.h5)")
 @click.option("--skip-bad-images", is_flag=True)
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32", show_default=True,
+              help="NinjaNet arithmetic with --run (BatchNorms folded; bf16: matrix products in bfloat16)")
 @config_options()
-def extract(images, base, weights, detector, out, skip_bad_images, cfg: Config) -> None:
+def extract(images, base, run_dir, weights, detector, out, skip_bad_images, precision, cfg: Config) -> None:
     """Detect and describe every image of a folder into one HDF5 feature file (hloc layout)."""
     from ninjadesc.features.descriptors import build_base
     from ninjadesc.features.extract import main
 
-    b = build_base(base, weights, "cpu")
-    s = main(cfg, images, b, out, detector, skip_bad=skip_bad_images)
+    if (base is None) == (run_dir is None):
+        raise click.UsageError("give --base NAME (base descriptors) or --run RUN (its NinjaDesc), not both")
+    encoder, attrs = None, None
+    if run_dir is not None:
+        from ninjadesc.evaluation.spec import load_run
+        from ninjadesc.models.inference import FoldedNinjaNet
+
+        _, b, net = load_run(run_dir, "cpu", weights)
+        encoder = FoldedNinjaNet.from_ninjanet(net, precision)
+        attrs = {"ninjanet": str(Path(run_dir).resolve()), "precision": precision}
+    else:
+        b = build_base(base, weights, "cpu")
+    s = main(cfg, images, b, out, detector, encoder, skip_bad=skip_bad_images, extra_attrs=attrs)
     click.echo(f"wrote {s['images']} images to {out}: {s['mean_keypoints']:.0f} keypoints per image, "
                f"{s['images_per_s']:.2f} images/s" + (f", skipped {len(s['skipped'])}" if s["skipped"] else ""))
 
@@ -149,10 +164,15 @@ def extract(images, base, weights, detector, out, skip_bad_images, cfg: Config) 
 @click.option("--features", required=True, type=click.Path(dir_okay=False), help="feature file of the run's base")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="the base's weight file, if moved")
-def convert(run_dir, features, out, weights) -> None:
-    """Convert a feature file of base descriptors into NinjaDesc (keypoints unchanged)."""
+@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32", show_default=True,
+              help="NinjaNet arithmetic (BatchNorms folded; bf16: matrix products in bfloat16)")
+def convert(run_dir, features, out, weights, precision) -> None:
+    """Convert a feature file of base descriptors into NinjaDesc (keypoints unchanged; streamed in
+    chunks, written atomically)."""
     from ninjadesc.evaluation.spec import load_run
-    from ninjadesc.features.featurefile import ImageFeatures, open_features, write_features
+    from ninjadesc.features.convert import convert_file
+    from ninjadesc.features.featurefile import open_features
+    from ninjadesc.models.inference import FoldedNinjaNet
 
     _, base, net = load_run(run_dir, "cpu", weights)
     ff = open_features(features)
@@ -161,16 +181,42 @@ def convert(run_dir, features, out, weights) -> None:
     if ff.attrs.get("base") != base.name or ff.attrs.get("weights_id") not in (None, base.weights_id):
         raise NinjaError(f"{features} holds {ff.attrs.get('base')}@{ff.attrs.get('weights_id')} descriptors, but "
                          f"the run was trained on {base.key}; extract with the run's base first")
+    enc = FoldedNinjaNet.from_ninjanet(net, precision)
+    s = convert_file(ff.path, out, enc, net.dim,
+                     {**ff.attrs, "ninjanet": str(Path(run_dir).resolve()), "precision": precision})
+    click.echo(f"converted {s['images']} images ({s['descriptors']} descriptors) to NinjaDesc: {out} — "
+               f"{s['descriptors_per_s']:.3g} descriptors/s, peak memory {s['peak_rss_mib']:.0f} MiB")
 
-    def items():
-        for name, f in ff:
-            import torch
 
-            d = net.encode(torch.from_numpy(f.descriptors)).numpy() if len(f.descriptors) else f.descriptors
-            yield name, ImageFeatures(f.keypoints, f.scores, d, f.image_size)
+@cli.command()
+@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
+@click.option("--format", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True)
+@click.option("--opset", type=int, default=None, help="ONNX opset (default: the project's)")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="model file to write (.onnx)")
+def export(run_dir, fmt, opset, out) -> None:
+    """Export a run's NinjaNet (BatchNorms folded, fp32) for runtimes without PyTorch."""
+    from ninjadesc.evaluation.spec import load_run
+    from ninjadesc.models.inference import ONNX_OPSET, export_onnx
 
-    n = write_features(out, items(), {**ff.attrs, "ninjanet": str(Path(run_dir).resolve())})
-    click.echo(f"converted {n} images to NinjaDesc: {out}")
+    cfg, base, net = load_run(run_dir, "cpu")
+    s = export_onnx(net, out, {"base": base.key, "run": Path(run_dir).name, "ninjadesc_version": __version__,
+                               "lam": str(cfg.joint_stage.lam)}, opset or ONNX_OPSET)
+    click.echo(f"wrote {out}: ONNX opset {s['opset']}, input 'descriptors' (N, {s['dim']}) float32 unit "
+               f"{base.key} descriptors, output 'ninjadesc' (N, {s['dim']})")
+
+
+@cli.command()
+@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
+@click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
+              help="HPatches-layout sequences (repeatable)")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None, help="the base's weight file, if moved")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="JSON file for the figures")
+@config_options()
+def precision(run_dir, sequences, weights, out, cfg: Config) -> None:
+    """Matching cost of each inference precision: changed mutual-NN matches and MMA vs eager fp32."""
+    from ninjadesc.evaluation.precision import format_report, main
+
+    click.echo(format_report(main(cfg, run_dir, list(sequences), Path(out) if out else None, weights)), nl=False)
 
 
 # --------------------------------------------------------------------------- train / demo
@@ -361,17 +407,29 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
 @click.option("--weights", "weights", multiple=True, metavar="NAME=FILE")
 @click.option("--batches", default="1000,10000,100000,1000000", show_default=True)
 @click.option("--repeats", type=int, default=5, show_default=True)
+@click.option("--what", default="encode,match,extract,train,convert", show_default=True,
+              help="comma-separated sections (extract needs --images)")
+@click.option("--match-sizes", default="1000,2000,4000,8000", show_default=True,
+              help="descriptors per image for the matching section")
+@click.option("--convert-size", default="1000x1024", show_default=True,
+              help="IMAGESxDESCRIPTORS of the generated file for the convert section")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="JSON file for the figures")
 @config_options()
-def speed(images, n_images, bases, weights, batches, repeats, out, cfg: Config) -> None:
-    """Throughput: NinjaNet encoding vs bare matmuls, extraction, attacker and joint steps."""
+def speed(images, n_images, bases, weights, batches, repeats, what, match_sizes, convert_size, out, cfg: Config) -> None:
+    """Throughput: NinjaNet encoding paths vs matmul rooflines, matching, extraction, training, convert."""
     from ninjadesc.data.images import list_images
     from ninjadesc.speed import format_report, main
 
     w = dict(item.split("=", 1) for item in weights)
     paths = list_images(images)[:n_images] if images else []
+    try:
+        conv = tuple(int(v) for v in convert_size.lower().split("x"))
+        assert len(conv) == 2
+    except (ValueError, AssertionError):
+        raise click.UsageError(f"--convert-size takes IMAGESxDESCRIPTORS, e.g. 1000x1024; got {convert_size!r}")
     res = main(cfg, Path(out) if out else None, paths, {b: w.get(b) for b in bases.split(",") if b},
-               [int(x) for x in batches.split(",")], repeats)
+               [int(x) for x in batches.split(",")], repeats, tuple(x for x in what.split(",") if x),
+               tuple(int(x) for x in match_sizes.split(",")), conv)  # type: ignore[arg-type]
     click.echo(format_report(res), nl=False)
 
 

@@ -1,0 +1,241 @@
+"""Inference paths: folded BatchNorms, bf16, ONNX export under ONNX Runtime, streaming convert,
+the precision report and the speed sections."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from click.testing import CliRunner
+
+from ninjadesc.cli import cli
+from ninjadesc.features.featurefile import ImageFeatures, read_features, write_features
+from ninjadesc.models.inference import FoldedNinjaNet, fold
+from ninjadesc.models.ninjanet import NinjaNet
+from ninjadesc.utils import NinjaError
+
+
+def trained_like(seed: int = 0, **kw) -> NinjaNet:
+    """A NinjaNet whose BatchNorms hold non-trivial running statistics (and gate, if residual)."""
+    torch.manual_seed(seed)
+    net = NinjaNet(**kw).train()
+    with torch.no_grad():
+        for _ in range(30):
+            net(F.normalize(torch.randn(256, net.dim) + 0.5, dim=1))
+        if net.residual:
+            net.gate.fill_(0.8)
+        net.pre[2].weight.uniform_(0.5, 2.0)
+        net.pre[2].bias.uniform_(-0.3, 0.3)
+    return net.eval()
+
+
+def unit(n: int, dim: int = 128, seed: int = 1) -> torch.Tensor:
+    return F.normalize(torch.randn(n, dim, generator=torch.Generator().manual_seed(seed)), dim=1)
+
+
+@pytest.fixture
+def run_folder(tmp_path):
+    """A run folder in the real format: config.yaml and ninjanet.safetensors of a SIFT NinjaNet."""
+    from ninjadesc.config import get_preset
+    from ninjadesc.engine import save_weights
+    from ninjadesc.features.descriptors import build_base
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = get_preset("tiny")
+    cfg.save(run / "config.yaml")
+    save_weights(run / "ninjanet.safetensors", {"ninjanet": trained_like(3)},
+                 {"base": build_base(cfg.base).key})
+    return run
+
+
+@pytest.mark.parametrize("kw", [{}, {"residual": True}, {"n_blocks": 2, "hidden": 64},
+                                {"hidden": 512}])
+def test_folded_equals_ninjanet_in_fp32(kw):
+    net = trained_like(**kw)
+    folded = FoldedNinjaNet.from_ninjanet(net, "fp32", chunk_rows=300)
+    x = unit(1000)
+    with torch.no_grad():
+        ref = net(x)
+    assert (folded(x) - ref).abs().max() < 1e-6
+    assert (folded.block(x, fused=False) - ref).abs().max() < 1e-6
+    # no costlier: 7 Linears + 2 BatchNorms become 5 Linears at the default sizes; with hidden 512
+    # the Linears stay apart (merging 512→128→512 would double the multiplies)
+    n_lin = sum(isinstance(m, torch.nn.Linear) for m in net.modules())
+    macs = sum(m.in_features * m.out_features for m in net.modules() if isinstance(m, torch.nn.Linear))
+    layers = fold(net)
+    assert len(layers) == {(): 5, ("residual",): 5, ("hidden", "n_blocks"): 7, ("hidden",): 7}[tuple(sorted(kw))]
+    assert len(layers) <= n_lin
+    assert sum(w.shape[0] * w.shape[1] for w, _, _ in layers) <= macs
+
+
+def test_bf16_path_is_close_and_unit():
+    net = trained_like()
+    x = unit(5000)
+    with torch.no_grad():
+        ref = net(x)
+    y = FoldedNinjaNet.from_ninjanet(net, "bf16")(x)
+    assert y.dtype == torch.float32
+    assert torch.allclose(y.norm(dim=1), torch.ones(5000), atol=1e-5)
+    assert (y - ref).abs().max() < 0.03
+    # nearest neighbours among the set almost all survive
+    nn_ref = (ref @ ref[:500].t()).topk(2, dim=0).indices[1]
+    nn_bf = (y @ y[:500].t()).topk(2, dim=0).indices[1]
+    assert (nn_ref == nn_bf).float().mean() > 0.95
+    with pytest.raises(NinjaError, match="unknown precision"):
+        FoldedNinjaNet.from_ninjanet(net, "fp8")
+    with pytest.raises(NinjaError, match=r"expects \(N, 128\)"):
+        FoldedNinjaNet.from_ninjanet(net)(torch.zeros(3, 64))
+
+
+def test_onnx_export_matches_pytorch_under_onnxruntime(run_folder, tmp_path, photo_sets):
+    ort = pytest.importorskip("onnxruntime")
+    import onnx
+
+    from ninjadesc.config import get_preset
+    from ninjadesc.data.images import read_image
+    from ninjadesc.evaluation.spec import load_run
+    from ninjadesc.features.extract import describe_whole
+
+    out = tmp_path / "ninjanet.onnx"
+    r = CliRunner().invoke(cli, ["export", "--run", str(run_folder), "--format", "onnx", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "opset 18" in r.output
+    model = onnx.load(str(out))
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert meta["base"].startswith("sift") and meta["producer"] == "ninjadesc"
+    assert any(o.version == 18 for o in model.opset_import if o.domain in ("", "ai.onnx"))
+    assert not list(tmp_path.glob(".*tmp*"))
+
+    _, base, net = load_run(run_folder)
+    img = read_image(sorted(photo_sets["test"].iterdir())[0])
+    _, real, _ = describe_whole(img, base, get_preset("tiny"))
+    assert real.shape[0] > 20
+    sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    for x in (unit(1), unit(7), unit(3000), real):
+        got = torch.from_numpy(sess.run(None, {"descriptors": x.numpy()})[0])
+        with torch.no_grad():
+            ref = net(x)
+        assert got.shape == ref.shape
+        assert (got - ref).abs().max() <= 1e-5
+        if len(x) > 1:
+            sim_ref, sim_got = ref @ ref.t(), got @ got.t()
+            sim_ref.fill_diagonal_(-2)
+            sim_got.fill_diagonal_(-2)
+            assert torch.equal(sim_ref.argmax(1), sim_got.argmax(1))
+
+
+def _feature_file(path, n_images=3, per_image=(5, 0, 130), dim=128, nan=False):
+    items = {}
+    for i in range(n_images):
+        n = per_image[i % len(per_image)]
+        d = unit(n, dim, seed=i).numpy() if n else np.zeros((0, dim), np.float32)
+        if nan and n:
+            d[-1, 0] = np.nan
+        items[f"sub/img{i}.jpg"] = ImageFeatures(np.random.rand(n, 2).astype(np.float32) * 50,
+                                                 np.ones(n, np.float32), d, (64, 48))
+    write_features(path, items, {"base": "sift", "weights_id": "", "ninjanet": ""})
+    return items
+
+
+def test_streaming_convert_equals_whole_encoding_and_is_atomic(tmp_path):
+    from ninjadesc.features.convert import convert_file
+
+    net = trained_like()
+    enc = FoldedNinjaNet.from_ninjanet(net)
+    items = _feature_file(tmp_path / "in.h5")
+    s = convert_file(tmp_path / "in.h5", tmp_path / "out.h5", enc, 128, {"base": "sift", "ninjanet": "x"},
+                     chunk_rows=32)
+    assert s["images"] == 3 and s["descriptors"] == 135 and s["peak_rss_mib"] > 0
+    got, attrs = read_features(tmp_path / "out.h5")
+    assert attrs["ninjanet"] == "x"
+    for name, f in items.items():
+        assert np.array_equal(got[name].keypoints, f.keypoints)
+        assert got[name].descriptors.shape == f.descriptors.shape
+        if len(f.descriptors):
+            with torch.no_grad():
+                ref = net(torch.from_numpy(f.descriptors)).numpy()
+            assert np.abs(got[name].descriptors - ref).max() < 1e-6
+
+    # interrupted half-way: nothing under the final name, no temporary left, the input intact
+    calls = []
+
+    def dies(x):
+        calls.append(len(x))
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return enc(x)
+
+    with pytest.raises(KeyboardInterrupt):
+        convert_file(tmp_path / "in.h5", tmp_path / "cut.h5", dies, 128, {}, chunk_rows=32)
+    assert not (tmp_path / "cut.h5").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.h5", "out.h5"]
+
+    _feature_file(tmp_path / "nan.h5", nan=True)
+    with pytest.raises(NinjaError, match="NaN"):
+        convert_file(tmp_path / "nan.h5", tmp_path / "o2.h5", enc, 128, {})
+    _feature_file(tmp_path / "d64.h5", dim=64)
+    with pytest.raises(NinjaError, match="64-D descriptors; this NinjaNet takes 128-D"):
+        convert_file(tmp_path / "d64.h5", tmp_path / "o3.h5", enc, 128, {})
+    assert not (tmp_path / "o2.h5").exists() and not (tmp_path / "o3.h5").exists()
+
+
+def test_convert_and_extract_cli_with_precision(run_folder, photo_sets, tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--base", "sift", "--preset", "tiny",
+                            "--out", str(tmp_path / "sift.h5")])
+    assert r.exit_code == 0, r.output
+    outs = {}
+    for p in ("fp32", "bf16"):
+        r = runner.invoke(cli, ["convert", "--run", str(run_folder), "--features", str(tmp_path / "sift.h5"),
+                                "--precision", p, "--out", str(tmp_path / f"n_{p}.h5")])
+        assert r.exit_code == 0, r.output
+        assert "descriptors/s" in r.output and "peak memory" in r.output
+        outs[p], attrs = read_features(tmp_path / f"n_{p}.h5")
+        assert attrs["precision"] == p
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--run", str(run_folder), "--preset",
+                            "tiny", "--precision", "bf16", "--out", str(tmp_path / "direct.h5")])
+    assert r.exit_code == 0, r.output
+    direct, attrs = read_features(tmp_path / "direct.h5")
+    assert attrs["ninjanet"] and attrs["precision"] == "bf16"
+    for name, f in direct.items():
+        assert np.array_equal(f.keypoints, outs["bf16"][name].keypoints)
+        assert np.abs(f.descriptors - outs["bf16"][name].descriptors).max() < 1e-5
+        assert np.abs(outs["fp32"][name].descriptors - outs["bf16"][name].descriptors).max() < 0.03
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--run", str(run_folder), "--base",
+                            "sift", "--out", str(tmp_path / "x.h5")])
+    assert r.exit_code == 2 and "not both" in r.output
+
+
+def test_precision_report(run_folder, sequences, tmp_path):
+    r = CliRunner().invoke(cli, ["precision", "--run", str(run_folder), "--sequences", str(sequences),
+                                 "--preset", "tiny", "--out", str(tmp_path / "p.json")])
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "p.json").read_text())
+    assert res["n_pairs"] == 4 and res["reference_matches"] > 0
+    ref = res["paths"]["eager_fp32"]
+    assert ref["lost_share"] == 0 and ref["new_share"] == 0
+    assert res["paths"]["folded_fp32"]["changed_share"] <= 0.01
+    assert abs(res["paths"]["folded_fp32"]["mma"]["3"] - ref["mma"]["3"]) <= 0.01
+    assert 0 <= res["paths"]["folded_bf16"]["changed_share"] <= 1
+
+
+def test_speed_sections_write_the_results_contract(tmp_path):
+    from ninjadesc.config import get_preset
+    from ninjadesc.speed import format_report, main
+
+    res = main(get_preset("tiny"), tmp_path / "s.json", [], {}, [500, 3000], 1, ("encode", "match", "convert"),
+               (200,), (4, 300))
+    saved = json.loads((tmp_path / "s.json").read_text())
+    paths = {r["path"] for r in saved["encode"]}
+    assert {"eager_fp32", "folded_fp32", "folded_bf16", "mm_fp32", "mm_bf16"} <= paths
+    assert ("onnxruntime" in paths) == saved["encode_info"]["onnxruntime"]
+    assert all(r["per_s"] > 0 and r["batch"] in (500, 3000) for r in saved["encode"])
+    assert {(r["n"], r["precision"]) for r in saved["match"]} == {(200, "fp32"), (200, "bf16")}
+    assert saved["convert"]["fp32"]["descriptors"] == 1200
+    assert "folded_bf16" in format_report(res)
+    with pytest.raises(NinjaError, match="unknown speed section"):
+        main(get_preset("tiny"), None, [], {}, [500], 1, ("encode", "warp"))
