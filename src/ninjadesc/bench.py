@@ -14,6 +14,8 @@ bench resumes where it stopped (and a finished one does no work)::
                                     stage 1 alone, with no joint stage)
     OUT/<base>/lam_<λ>/attack/      a fresh attacker on that NinjaDesc, same budget as the raw one
     OUT/<base>/lam_<λ>/utility/     its utility
+    OUT/<base>/<raw|lam_λ>/sfm/<scene>/       with ``--sfm DIR``: ``ninjadesc sfm`` on each scene
+    OUT/<base>/<raw|lam_λ>/localize/<scene>/  and ``ninjadesc localize`` where it has gt_cameras/
 
 Extra attacker seeds (``--seeds 0,1,2``) add sibling cells ``attack_seed<s>/`` to the headline
 cells — raw, keypoints only and the default λ (``joint_stage.lam``) — in the same folder; every
@@ -62,12 +64,13 @@ class Bench:
     def __init__(self, cfg: Config, images: dict[str, ImageSet], sequences: str | Path | list[str | Path], bases: list[str],
                  weights: dict[str, str], lams: list[float], out: Path, d: DistInfo,
                  cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False,
-                 seeds: list[int] | None = None):
+                 seeds: list[int] | None = None, sfm_dir: str | Path | None = None):
         self.cfg, self.images = cfg, images
         self.sequences = [Path(sequences)] if isinstance(sequences, (str, Path)) else [Path(p) for p in sequences]
         self.bases, self.weights, self.lams = bases, weights, lams
         self.out, self.d, self.cache_dir, self.command, self.skip_bad = Path(out), d, cache_dir, command, skip_bad
         self.did_work = False
+        self.sfm_scenes = sfm_scenes(sfm_dir) if sfm_dir is not None else []
         self._utility_data: UtilityData | None = None
         base_seed = cfg.runtime.seed
         self.seeds = list(dict.fromkeys([base_seed, *(seeds or [])]))  # the config's seed first, no repeats
@@ -124,6 +127,35 @@ class Bench:
             return m
 
         return self._cell(folder, f"utility {spec}", fn, self.cfg, UTILITY_SECTIONS, {"sequences": sequences})
+
+    def sfm(self, base: str, specs: dict[str, str]) -> dict[str, dict[str, dict[str, Any]]]:
+        """``{scene: {row: {"sfm": metrics, "localize": metrics}}}``: SfM of every ``--sfm`` scene, and
+        localisation where the scene has ``gt_cameras/``, for each descriptor row (raw, each λ)."""
+        from ninjadesc.sfm.localize import run_localize
+        from ninjadesc.sfm.reconstruct import run_sfm
+
+        cfg, w = self.base_cfg(base), self.weights.get(base)
+        out: dict[str, dict[str, dict[str, Any]]] = {}
+        for scene in self.sfm_scenes:
+            gt = scene / "gt_cameras" if (scene / "gt_cameras").is_dir() else None
+            for key, spec in specs.items():
+                cell = self.out / base / key
+                row = {"sfm": self._scene_cell(cell / "sfm" / scene.name, f"sfm {scene.name} {spec}", cfg,
+                                               lambda f: run_sfm(cfg, scene, spec, f, gt, None, w))}
+                if gt is not None:
+                    row["localize"] = self._scene_cell(cell / "localize" / scene.name, f"localize {scene.name} {spec}",
+                                                       cfg, lambda f: run_localize(cfg, scene, gt, spec, f, None, w))
+                out.setdefault(scene.name, {})[key] = row
+        return out
+
+    def _scene_cell(self, folder: Path, what: str, cfg: Config, run) -> dict[str, Any]:
+        """A cell whose command writes its own metrics.json into ``folder`` (``run(folder)``)."""
+        def fn():
+            folder.mkdir(parents=True, exist_ok=True)
+            cfg.save(folder / "config.yaml")
+            return run(folder)
+
+        return self._cell(folder, what, fn, cfg, SFM_SECTIONS)
 
     def base_cfg(self, base: str) -> Config:
         return self.cfg.with_overrides({"base": base, "base_weights": self.weights.get(base)})
@@ -215,6 +247,9 @@ class Bench:
                               "kponly": {"attack": loaded["kponly"]},
                               "mean-image": {"attack": [load_attack(mean_folder)]},
                               "lams": lam_rows, "floor_ssim": floor}
+            if self.sfm_scenes:
+                per_base[base]["sfm"] = self.sfm(base, {"raw": f"raw:{base}",
+                                                        **{lam_name(lam): str(cells[lam]) for lam in self.lams}})
         from ninjadesc.report.bench_report import write_report
 
         results = summarise(per_base, self)
@@ -228,6 +263,28 @@ class Bench:
 ATTACK_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "recon", "attack")
 UTILITY_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "eval")
 LAM_SECTIONS = ("preset", *STAGES12_SECTIONS, "joint_stage", "runtime.seed")
+SFM_SECTIONS = ("preset", "base", "base_weights", "sfm", "runtime.seed")
+
+
+def sfm_scenes(folder: str | Path) -> list[Path]:
+    """The scenes of ``--sfm DIR``: DIR itself when it holds images, else its sub-folders that do."""
+    from ninjadesc.data.images import IMAGE_EXTENSIONS
+    from ninjadesc.utils import NinjaError
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise NinjaError(f"--sfm {folder} is not a folder")
+
+    def has_images(d: Path) -> bool:
+        root = d / "images" if (d / "images").is_dir() else d
+        return any(p.suffix.lower() in IMAGE_EXTENSIONS for p in root.iterdir() if p.is_file())
+
+    if has_images(folder):
+        return [folder]
+    scenes = sorted(d for d in folder.iterdir() if d.is_dir() and has_images(d))
+    if not scenes:
+        raise NinjaError(f"--sfm {folder} holds no scene (a folder of images, or of images/ and gt_cameras/)")
+    return scenes
 
 
 def _stale(folder: Path, metrics: dict[str, Any], cfg: Config, sections: tuple[str, ...],
@@ -272,6 +329,11 @@ def _record_floor(folder: Path, floor: float) -> None:
 
 
 UTILITY_KEYS = ("verification_map", "matching_map", "retrieval_map")
+SFM_KEYS = {"sfm": ("n_images", "registered_images", "points3d", "observations", "mean_track_length",
+                    "mean_reprojection_error", "median_position_error_m", "median_rotation_error_deg", "recall",
+                    "failure", "wall_s"),
+            "localize": ("n_queries", "n_localized", "recall", "median_position_error_m", "median_rotation_error_deg",
+                         "mean_inliers", "wall_s")}
 
 
 def _selected(stage: dict[str, Any]) -> dict[str, Any]:
@@ -354,8 +416,13 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
         st = b["lams"][next(iter(b["lams"]))]["train"]["stages"] if b["lams"] else {}
         walls += [st.get(k, {}).get("seconds", 0) for k in ("stage1_utility", "stage2_inversion")]
         total += sum(walls)
+        if "sfm" in b:
+            walls += [m.get("wall_s") or 0 for sc in b["sfm"].values() for r in sc.values() for m in r.values()]
         out["bases"][base] = {"rows": rows, "floor_ssim": floor, "floor_from": "kponly" if rows["kponly"]["ssim"] >=
                               rows["mean-image"]["ssim"] else "mean-image", "compute_s": sum(walls)}
+        if "sfm" in b:
+            out["bases"][base]["sfm"] = {scene: {key: {kind: {k: m.get(k) for k in SFM_KEYS[kind]} for kind, m in r.items()}
+                                                 for key, r in sc.items()} for scene, sc in b["sfm"].items()}
         mean_wall = rows["mean-image"].get("wall_s") or 0
     out["compute_s"] = total + mean_wall
     return out

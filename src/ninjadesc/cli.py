@@ -225,7 +225,8 @@ def precision(run_dir, sequences, weights, out, cfg: Config) -> None:
 @click.option("--base", default=None, help="base descriptor (default: the config's)")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the base")
 @click.option("--lam", type=float, default=None, help="λ, the privacy parameter (joint_stage.lam)")
-@click.option("--pairs", default=None, help="generated | phototour:ROOT | sequences:DIR (pairs.source)")
+@click.option("--pairs", default=None, help="generated | phototour:ROOT | sequences:DIR | colmap:MODEL_DIR[,MODEL_DIR…] "
+              "(pairs.source)")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="run folder")
 @click.option("--resume", is_flag=True, help="continue from the run folder's last checkpoints")
 @click.option("--stages-from", type=click.Path(file_okay=False), default=None,
@@ -371,10 +372,13 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
 @click.option("--lams", default="0.1,1.0,2.5", show_default=True, help="comma-separated λ values")
 @click.option("--seeds", default=None, help="attacker seeds for the headline cells (raw, keypoints only, the default "
               "λ), e.g. 0,1,2; extra seeds add cells to the same folder")
+@click.option("--sfm", "sfm_dir", default=None, type=click.Path(file_okay=False),
+              help="SfM scenes (a scene, or a folder of them; gt_cameras/ adds localisation): SfM and localisation "
+                   "rows for raw and every λ")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @config_options()
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
-          seeds, out, cache, cfg: Config) -> None:
+          seeds, sfm_dir, out, cache, cfg: Config) -> None:
     """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
     from ninjadesc.bench import Bench
 
@@ -391,12 +395,56 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
     d = _dist_device(cfg)
     seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
-              skip_bad_images, seed_list)
+              skip_bad_images, seed_list, sfm_dir)
     b.run()
     if d.is_main:
         click.echo((Path(out) / "report.md").read_text().split("## Trade-off")[0])
         if not b.did_work:
             click.echo("every cell was already finished: nothing recomputed")
+
+
+# --------------------------------------------------------------------------- SfM / localisation
+@cli.command()
+@click.option("--images", required=True, type=click.Path(), help="a scene folder (DIR or DIR/images)")
+@click.option("--descriptor", required=True, help="raw:NAME, a run folder or file:PATH.h5")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the base")
+@click.option("--gt", "gt_dir", type=click.Path(), default=None, help="folder of .camera ground-truth files")
+@click.option("--pairs", "pairs_file", type=click.Path(dir_okay=False), default=None,
+              help="image-pair list (name1 name2 per line; default: every pair)")
+@click.option("--out", required=True, type=click.Path(file_okay=False))
+@config_options()
+def sfm(images, descriptor, weights, gt_dir, pairs_file, out, cfg: Config) -> None:
+    """Structure from Motion with any descriptor (COLMAP's incremental mapper through pycolmap)."""
+    from ninjadesc.sfm.reconstruct import format_table, run_sfm
+
+    click.echo(format_table(run_sfm(cfg, images, descriptor, out, gt_dir, pairs_file, weights)), nl=False)
+
+
+@cli.command()
+@click.option("--images", required=True, type=click.Path(), help="a scene folder (DIR or DIR/images)")
+@click.option("--gt", "gt_dir", required=True, type=click.Path(), help="folder of .camera ground-truth files")
+@click.option("--descriptor", required=True, help="raw:NAME, a run folder or file:PATH.h5")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the base")
+@click.option("--query-every", type=int, default=None, help="every K-th image is a query (default: sfm.query_every)")
+@click.option("--out", required=True, type=click.Path(file_okay=False))
+@config_options()
+def localize(images, gt_dir, descriptor, weights, query_every, out, cfg: Config) -> None:
+    """Visual localisation: a map triangulated from ground-truth poses, queries by 2D–3D matching."""
+    from ninjadesc.sfm.localize import format_table, run_localize
+
+    click.echo(format_table(run_localize(cfg, images, gt_dir, descriptor, out, query_every, weights)), nl=False)
+
+
+@cli.command("export-colmap")
+@click.option("--features", required=True, type=click.Path(dir_okay=False), help="feature file (hloc layout)")
+@click.option("--matches", type=click.Path(dir_okay=False), default=None, help="hloc match file")
+@click.option("--database", required=True, type=click.Path(dir_okay=False), help="COLMAP database to write")
+def export_colmap(features, matches, database) -> None:
+    """Write a feature file (and matches) into a new COLMAP database for your own COLMAP pipeline."""
+    from ninjadesc.sfm.database import export_colmap as run
+
+    s = run(features, database, matches)
+    click.echo(f"wrote {database}: {s['images']} images, {s['keypoints']} keypoints, {s['matched_pairs']} matched pairs")
 
 
 @cli.command()

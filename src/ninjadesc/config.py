@@ -87,7 +87,8 @@ class PairsConf:
     """Patch pairs for the utility loss.
 
     ``source``: ``generated`` (cut from the training photos under random homographies),
-    ``phototour:ROOT`` (UBC PhotoTour via torchvision) or ``sequences:DIR`` (HPatches layout).
+    ``phototour:ROOT`` (UBC PhotoTour via torchvision), ``sequences:DIR`` (HPatches layout) or
+    ``colmap:MODEL_DIR[,MODEL_DIR…]`` (two observations of one 3D point of a COLMAP model).
     """
 
     source: str = "generated"
@@ -179,6 +180,20 @@ class EvalConf:
 
 
 @dataclass
+class SfmConf:
+    """``ninjadesc sfm`` / ``localize``: whole-image features, matching and COLMAP settings."""
+
+    max_side: int = 1024  # working resolution: longer side (keypoints are stored in original pixels)
+    max_keypoints: int = 2048  # DoG keypoints per image
+    ratio: float = 0.0  # Lowe's ratio test on descriptor distances (0: mutual nearest neighbours only)
+    min_matches: int = 15  # image pairs with fewer matches are not written to the database
+    align_max_error_m: float = 0.5  # RANSAC inlier threshold of the similarity to the ground-truth centres
+    pose_max_error_px: float = 12.0  # absolute-pose RANSAC threshold (pixels of the original image)
+    query_every: int = 4  # localize: every K-th image (sorted by name) is a query
+    threads: int = 0  # COLMAP's threads (0: all cores)
+
+
+@dataclass
 class RuntimeConf:
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
@@ -202,6 +217,7 @@ class Config:
     joint_stage: JointStageConf = field(default_factory=JointStageConf)
     attack: AttackConf = field(default_factory=AttackConf)
     eval: EvalConf = field(default_factory=EvalConf)
+    sfm: SfmConf = field(default_factory=SfmConf)
     runtime: RuntimeConf = field(default_factory=RuntimeConf)
 
     # ------------------------------------------------------------------ helpers
@@ -375,6 +391,8 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "eval.hp_patches_per_seq": 40,
         "eval.retrieval_distractors": 200,
         "eval.fpr95_pairs": 400,
+        "sfm.max_side": 400,
+        "sfm.max_keypoints": 600,
     },
 }
 

@@ -66,6 +66,32 @@ def utility_table(results: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def sfm_table(results: dict[str, Any]) -> list[list[str]] | None:
+    """One row per scene and descriptor: the SfM table, and localisation where there is ground truth."""
+    head = ["base", "scene", "descriptor", "registered", "points", "observations", "track length",
+            "reproj. error px", "SfM median position error (aligned)", "localised",
+            "recall 0.25 m, 2° / 0.5 m, 5° / 5 m, 10°", "median error"]
+    rows = [head]
+    for base, b in results["bases"].items():
+        for scene, by_key in (b.get("sfm") or {}).items():
+            for key, r in by_key.items():
+                s, loc = r["sfm"], r.get("localize")
+                label = f"raw {base}" if key == "raw" else f"NinjaDesc λ={b['rows'][key]['lambda']}"
+                pos = s.get("median_position_error_m")
+                if loc:
+                    rec = " / ".join(f"{100 * v:.0f} %" for v in loc["recall"].values())
+                    med = loc.get("median_position_error_m")
+                    loc_cells = [f"{loc['n_localized']}/{loc['n_queries']}", rec,
+                                 "–" if med is None else f"{100 * med:.1f} cm, {loc['median_rotation_error_deg']:.2f}°"]
+                else:
+                    loc_cells = ["–", "–", "–"]
+                rows.append([base, scene, label, f"{s['registered_images']}/{s['n_images']}", str(s["points3d"]),
+                             str(s["observations"]), _f(s["mean_track_length"], "{:.2f}"),
+                             _f(s["mean_reprojection_error"], "{:.3f}"),
+                             "–" if pos is None else f"{100 * pos:.1f} cm", *loc_cells])
+    return rows if len(rows) > 1 else None
+
+
 def markdown_table(rows: list[list[str]]) -> str:
     out = ["| " + " | ".join(rows[0]) + " |", "|" + "---|" * len(rows[0])]
     out += ["| " + " | ".join(r) + " |" for r in rows[1:]]
@@ -157,7 +183,7 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
               f"seed {results['seed']} elsewhere. Intervals: paired bootstrap over the test photos (10,000 "
               f"resamples, per-image SSIM averaged over seeds).")
     head = head + " " + budget
-    pt, ut = privacy_table(results), utility_table(results)
+    pt, ut, st = privacy_table(results), utility_table(results), sfm_table(results)
     floors = "; ".join(f"{b}: {x['floor_ssim']:.3f} ({x['floor_from']})" for b, x in results["bases"].items())
     md = [
         "# NinjaDesc benchmark", "", head, "", f"Command: `{results['command']}`", "",
@@ -168,6 +194,11 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
         "sequences' native pixels); mAPs are the HPatches verification / matching / retrieval tasks on patches "
         "generated from the sequences; FPR95 on pairs cut from the sequences (negatives half from the same "
         "sequence, half from others).", "",
+        *(["## SfM and localisation", "", markdown_table(st),
+           "SfM: COLMAP's incremental mapper on mutual-nearest-neighbour matches (pycolmap); the largest model, "
+           "aligned to the ground-truth centres where there are some. Localisation: every "
+           f"{results['config']['sfm']['query_every']}-th image a query against a map triangulated from the other "
+           "images' ground-truth poses; a query that fails counts as a miss.", ""] if st else []),
         "## Trade-off", "", "![trade-off](tradeoff.png)", "", "## Reconstructions", "",
         "![reconstructions](reconstructions.png)", "",
         "<details><summary>config</summary>", "", "```yaml", yaml.safe_dump(results["config"], sort_keys=False).strip(),
@@ -180,7 +211,9 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>NinjaDesc benchmark</title><style>{style}</style>"
             f"</head><body><h1>NinjaDesc benchmark</h1><p>{html.escape(head)}</p><p>Command: <code>"
             f"{html.escape(results['command'])}</code></p><h2>Privacy</h2>{_html_table(pt)}<p>Descriptor-free floor SSIM: "
-            f"{html.escape(floors)}</p><h2>Utility</h2>{_html_table(ut)}<h2>Trade-off</h2>{_img(out / 'tradeoff.png')}"
+            f"{html.escape(floors)}</p><h2>Utility</h2>{_html_table(ut)}"
+            + (f"<h2>SfM and localisation</h2>{_html_table(st)}" if st else "")
+            + f"<h2>Trade-off</h2>{_img(out / 'tradeoff.png')}"
             f"<h2>Reconstructions</h2>{_img(out / 'reconstructions.png')}<h2>Config</h2><pre>"
             f"{html.escape(yaml.safe_dump(results['config'], sort_keys=False))}</pre></body></html>")
     (out / "report.html").write_text(page)

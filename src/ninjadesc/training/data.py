@@ -79,11 +79,20 @@ def _cached(key: dict, cache_dir: Path | None, build) -> dict[str, torch.Tensor]
     return tensors
 
 
+def _model_stamp(model: str | Path) -> list:
+    """A COLMAP model's identity for the cache: its path and its points file's size and time."""
+    for name in ("points3D.bin", "points3D.txt"):
+        if (Path(model) / name).is_file():
+            st = (Path(model) / name).stat()
+            return [str(Path(model).resolve()), st.st_size, st.st_mtime_ns]
+    raise NinjaError(f"{model} is not a COLMAP model folder (no points3D.bin / points3D.txt)")
+
+
 def _source(cfg: Config) -> tuple[str, str]:
     kind, _, arg = cfg.pairs.source.partition(":")
-    if kind not in ("generated", "phototour", "sequences") or (kind != "generated" and not arg):
-        raise NinjaError(f"unknown pair source {cfg.pairs.source!r}; use generated, phototour:ROOT "
-                         f"or sequences:DIR")
+    if kind not in ("generated", "phototour", "sequences", "colmap") or (kind != "generated" and not arg):
+        raise NinjaError(f"unknown pair source {cfg.pairs.source!r}; use generated, phototour:ROOT, "
+                         f"sequences:DIR or colmap:MODEL_DIR[,MODEL_DIR…]")
     return kind, arg
 
 
@@ -112,6 +121,12 @@ def utility_pairs(cfg: Config, base: BaseDescriptor, train_images: ImageSet | No
     elif kind == "phototour":
         tr = _cached({**common, "split": "train", "phototour": [str(Path(arg).resolve()), pc.phototour_train]},
                      cache_dir, lambda: describe_pairs(phototour_pairs(arg, pc.phototour_train, pc.n_train, seed)))
+    elif kind == "colmap":
+        from ninjadesc.data.colmap_pairs import colmap_pairs
+
+        models = [m for m in arg.split(",") if m]
+        tr = _cached({**common, "split": "train", "colmap": [_model_stamp(m) for m in models]}, cache_dir,
+                     lambda: describe_pairs(colmap_pairs(models, pc.n_train, seed)))
     else:
         from ninjadesc.data.sequences import read_sequences
 

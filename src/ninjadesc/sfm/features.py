@@ -1,0 +1,61 @@
+"""Scene features for SfM: DoG keypoints and the descriptors under test, per image.
+
+Keypoints are detected and described at ``sfm.max_side`` (longer side) and stored in pixels of the
+original image, pixel centres at integers (the feature-file convention; COLMAP's +0.5 is added when
+the database is written).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ninjadesc.config import Config
+from ninjadesc.data.images import list_images, read_image
+from ninjadesc.evaluation.mma import to_native
+from ninjadesc.evaluation.spec import Descriptor, features_for_image
+from ninjadesc.features.featurefile import ImageFeatures, write_features
+from ninjadesc.utils import NinjaError, progress
+
+
+def scene_images(folder: str | Path) -> tuple[Path, list[str]]:
+    """A scene's image folder (``DIR/images`` where it exists, else ``DIR``) and its image names
+    (relative paths, sorted). Refuses scenes with fewer than two images."""
+    folder = Path(folder)
+    root = folder / "images" if (folder / "images").is_dir() else folder
+    names = [p.relative_to(root).as_posix() for p in list_images(root)]
+    if len(names) < 2:
+        raise NinjaError(f"{root} holds {len(names)} image(s); SfM needs at least 2")
+    return root, names
+
+
+def sfm_config(cfg: Config) -> Config:
+    """The whole-image extraction settings with the SfM working size and keypoint budget."""
+    return cfg.with_overrides({"images.match_max_side": cfg.sfm.max_side,
+                               "keypoints.match_max_keypoints": cfg.sfm.max_keypoints,
+                               "keypoints.match_detector": "dog"})
+
+
+def extract_scene(d: Descriptor, root: Path, names: list[str], cfg: Config, out: Path | None = None,
+                  frames: dict[str, np.ndarray] | None = None) -> dict[str, ImageFeatures]:
+    """Features of every image, written to ``out`` (a feature file) when given. ``frames``, when
+    given, receives each image's keypoint frames: affine shapes ``(N, 2, 2)`` in original pixels
+    (kornia's convention: 6 σ in radius), for the database."""
+    if d.kind in ("kponly", "mean-image"):
+        raise NinjaError(f"{d.spec} has no descriptors to match; SfM needs raw:NAME, a run folder or file:PATH")
+    wcfg = sfm_config(cfg)
+    feats: dict[str, ImageFeatures] = {}
+    for name in progress(names, desc=f"features {d.label}", unit="img"):
+        img = read_image(root / name)
+        kp, desc, scale = features_for_image(d, name, img, wcfg)
+        xy = to_native(kp.xy, scale).float().numpy()
+        if frames is not None:
+            frames[name] = (kp.lafs[:, :, :2].double() / torch.tensor(scale, dtype=torch.float64).view(1, 2, 1)).numpy()
+        feats[name] = ImageFeatures(xy, kp.scores.float().numpy(), desc.float().numpy().astype(np.float32),
+                                    (int(img.shape[-1]), int(img.shape[-2])))
+    if out is not None:
+        write_features(out, feats, {"descriptor": d.spec, "detector": "dog", "max_side": cfg.sfm.max_side,
+                                    "preset": cfg.preset})
+    return feats
