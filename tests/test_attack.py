@@ -166,6 +166,31 @@ def test_database_attack_modes_end_to_end(mode, ninja_run, splits, tiny_cfg, tmp
         assert m["distance_vs_k"]["1"] == pytest.approx(nn_m["estimate_distance"]["nn"])
 
 
+def test_adaptive_attack_starts_from_the_co_trained_adversary(ninja_run, splits, tiny_cfg, tmp_path):
+    from ninjadesc.engine import load_weights
+    from ninjadesc.evaluation.attack import co_trained_adversary
+    from ninjadesc.inverter import InversionBudget
+    from ninjadesc.models.inversion import build_inversion
+
+    phi, budget = co_trained_adversary(ninja_run, InversionBudget.attack(tiny_cfg))
+    ref = build_inversion(budget.arch, 128, budget.widths, False)
+    load_weights(ninja_run / "inversion.safetensors", {"phi": ref})
+    for (k, a), (_, b) in zip(phi.state_dict().items(), ref.state_dict().items()):
+        assert torch.equal(a, b), k
+    assert budget.steps == tiny_cfg.attack.steps  # the fresh attacker's budget
+    # fine-tuned from Φ, not from a fresh network of the same seed: another attacker
+    m = run_attack(tiny_cfg, resolve(str(ninja_run)), splits["train"], splits["val"], splits["test"], tmp_path / "a",
+                   DistInfo(), mode="adaptive")
+    assert m["mode"] == "adaptive" and m["initialised_from"].endswith("inversion.safetensors")
+    assert m["steps"] == tiny_cfg.attack.steps and 0 <= m["ssim"] <= 1
+    d = run_attack(tiny_cfg, resolve(str(ninja_run)), splits["train"], splits["val"], splits["test"], tmp_path / "d",
+                   DistInfo(), mode="direct")
+    assert m["ssim"] != d["ssim"]
+    with pytest.raises(NinjaError, match="co-trained adversary"):
+        run_attack(tiny_cfg, resolve("raw:sift"), splits["train"], splits["val"], splits["test"], tmp_path / "x",
+                   DistInfo(), mode="adaptive")
+
+
 def test_oracle_pick_is_the_closest_candidate_brute_force():
     from ninjadesc.evaluation.attack import oracle_pick
 
@@ -260,3 +285,24 @@ def test_cosine_schedule_and_the_convergence_rule():
     assert c["steps"] == [250, 500, 750, 1000] and c["converged"] and c["last_quarter_gain"] == pytest.approx(0.002)
     hist[-1]["val_ssim"] = 0.47
     assert not learning_curve(hist, b)["converged"]
+
+
+def test_face_detector_on_a_real_face_and_a_blank_image():
+    from conftest import photo
+
+    from ninjadesc.evaluation.faces import FaceDetector, detection_rate, iou
+
+    det = FaceDetector()
+    face = torch.from_numpy(photo("astronaut")).permute(2, 0, 1).float() / 255
+    boxes = det.detect(face)
+    assert len(boxes) >= 1
+    x, y, w, h = boxes[0]
+    assert 60 < x + w / 2 < 180 and 20 < y + h / 2 < 140  # her face, upper middle of the 256-px image
+    blank = torch.full_like(face, 0.5)
+    assert len(det.detect(blank)) == 0
+    faces = torch.stack([face, blank])
+    r = detection_rate(det, faces, torch.stack([face, face]))
+    assert r["found"] == [True, None] and r["face_detect_rate"] == 1.0 and r["n_with_face"] == 1
+    assert detection_rate(det, faces, torch.stack([blank, blank]))["face_detect_rate"] == 0.0
+    assert iou(np.array([0, 0, 10, 10]), np.array([5, 0, 10, 10])) == pytest.approx(50 / 150)
+    assert iou(np.array([0, 0, 10, 10]), np.array([20, 20, 5, 5])) == 0.0

@@ -58,3 +58,45 @@ def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tm
         assert json.loads((out / cell / "metrics.json").read_text())["steps"] == (0 if "mean" in cell else 4), cell
     assert nets == {p: p.stat().st_mtime_ns for p in out.rglob("ninjanet.safetensors")}
     assert utility == (out / "sift" / "lam_2" / "utility" / "metrics.json").stat().st_mtime_ns
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_path):
+    import shutil
+
+    from conftest import shared_path
+
+    faces = tmp_path / "faces"
+    faces.mkdir()
+    for name in ("src_female_039913.jpg", "src_male_005735.jpg"):
+        shutil.copy(shared_path("data", "faces", name), faces / name)
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--bases", "sift",
+            "--lams", "1.0", "--preset", "tiny", "--attacks", "direct,long,adaptive,inverse-mlp,nn",
+            "--faces", str(faces), "--out", str(tmp_path / "b")]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "b"
+    res = json.loads((out / "results.json").read_text())
+    rows = res["bases"]["sift"]["rows"]
+    assert set(rows["raw"]["attacks"]) == {"direct", "long"}  # the others need a NinjaDesc run
+    assert set(rows["lam_1"]["attacks"]) == {"direct", "long", "adaptive", "inverse-mlp", "nn"}
+    for k in ("raw", "lam_1"):
+        wc = rows[k]["worst_case"]
+        assert wc["ssim"] == max(a["ssim"] for a in rows[k]["attacks"].values())
+        assert rows[k]["attacks"][wc["attack"]]["ssim"] == wc["ssim"]
+        assert all({"ssim", "psnr", "mae"} <= set(a) for a in rows[k]["attacks"].values())
+    long = json.loads((out / "sift" / "lam_1" / "attack_long" / "metrics.json").read_text())
+    assert long["steps"] == 4 * res["config"]["attack"]["steps"]
+    assert json.loads((out / "sift" / "lam_1" / "attack_adaptive" / "metrics.json").read_text())["mode"] == "adaptive"
+    assert set(res["faces"]) == {"original", "raw:sift", "sift lam_1", "kponly:sift", "mean-image"}
+    assert res["faces"]["original"]["face_detect_rate"] == 1.0 and res["faces"]["original"]["n_images"] == 2
+    for v in res["faces"].values():
+        assert v["face_detect_rate"] is None or 0 <= v["face_detect_rate"] <= 1
+        assert 0 <= v["ssim"] <= 1
+    assert (out / "faces.png").stat().st_size > 1000
+    md = (out / "report.md").read_text()
+    assert "## Worst case over the attacks" in md and "## Faces" in md
+    r = CliRunner().invoke(cli, args)  # every attack cell resumes
+    assert r.exit_code == 0 and "nothing recomputed" in r.output

@@ -282,6 +282,19 @@ def test_colmap_models_give_real_multi_view_pairs(small_scene, tmp_path):
     assert pos < 0.75 * neg
     with pytest.raises(NinjaError, match="not a COLMAP model folder"):
         model_files(tmp_path)
+    # mixed with generated pairs in equal shares, groups kept apart
+    from ninjadesc.data.images import image_set
+    from ninjadesc.training.data import utility_pairs
+
+    cfg = tiny().with_overrides({"pairs.source": f"generated+colmap:{model}", "pairs.n_train": 301})
+    imgs = image_set(small_scene / "images")
+    mixed, _ = utility_pairs(cfg, sift, imgs, imgs, tmp_path / "cache")
+    assert len(mixed.a) == 301
+    only, _ = utility_pairs(cfg.with_overrides({"pairs.source": "generated", "pairs.n_train": 151}), sift, imgs, imgs,
+                            tmp_path / "cache")
+    assert len(torch.unique(mixed.group)) > len(torch.unique(only.group))
+    with pytest.raises(NinjaError, match="unknown pair source 'colmop:x'"):
+        utility_pairs(cfg.with_overrides({"pairs.source": "generated+colmop:x"}), sift, imgs, imgs)
     r = CliRunner().invoke(cli, ["train", "--train-images", str(small_scene / "images"), "--val-images",
                                  str(small_scene / "images"), "--pairs", f"colmap:{model}", "--preset", "tiny",
                                  "--lam", "0", "--set", "joint_stage.epochs=0", "--out", str(tmp_path / "run")])

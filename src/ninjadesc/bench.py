@@ -17,10 +17,18 @@ bench resumes where it stopped (and a finished one does no work)::
     OUT/<base>/<raw|lam_λ>/sfm/<scene>/       with ``--sfm DIR``: ``ninjadesc sfm`` on each scene
     OUT/<base>/<raw|lam_λ>/localize/<scene>/  and ``ninjadesc localize`` where it has gt_cameras/
 
+``--attacks direct,long,adaptive,inverse-mlp,nn,uresnet`` adds, beside each ``attack/``, a cell
+``attack_<name>/`` per other attack (on raw the ones that apply: long, uresnet); each row then
+carries every attack's figures and the worst case (the highest SSIM) in ``results.json``.
+
 Extra attacker seeds (``--seeds 0,1,2``) add sibling cells ``attack_seed<s>/`` to the headline
 cells — raw, keypoints only and the default λ (``joint_stage.lam``) — in the same folder; every
 other cell has one attacker (the config's seed). Per-image SSIMs are averaged over seeds, and each
 λ row carries paired bootstrap 95 % intervals over the test images (:mod:`ninjadesc.evaluation.stats`).
+
+``--faces DIR`` scores every row's direct attacker (trained on the usual photos) on the face photos
+in DIR, with the rate at which a face detector finds the original's face in the reconstructions
+(:mod:`ninjadesc.evaluation.faces`), and draws ``faces.png``.
 
 Then ``results.json``, ``tradeoff.png``, ``reconstructions.png``, ``report.md`` and ``report.html``.
 """
@@ -35,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config, config_difference
@@ -64,13 +73,21 @@ class Bench:
     def __init__(self, cfg: Config, images: dict[str, ImageSet], sequences: str | Path | list[str | Path], bases: list[str],
                  weights: dict[str, str], lams: list[float], out: Path, d: DistInfo,
                  cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False,
-                 seeds: list[int] | None = None, sfm_dir: str | Path | None = None):
+                 seeds: list[int] | None = None, sfm_dir: str | Path | None = None,
+                 attacks: list[str] | None = None, faces: ImageSet | None = None):
         self.cfg, self.images = cfg, images
         self.sequences = [Path(sequences)] if isinstance(sequences, (str, Path)) else [Path(p) for p in sequences]
         self.bases, self.weights, self.lams = bases, weights, lams
         self.out, self.d, self.cache_dir, self.command, self.skip_bad = Path(out), d, cache_dir, command, skip_bad
         self.did_work = False
         self.sfm_scenes = sfm_scenes(sfm_dir) if sfm_dir is not None else []
+        self.face_images = faces
+        self.attack_names = list(dict.fromkeys(["direct", *(attacks or [])]))
+        unknown = [a for a in self.attack_names if a not in ATTACKS]
+        if unknown:
+            from ninjadesc.utils import NinjaError
+
+            raise NinjaError(f"unknown attack {unknown[0]!r}; choose from {', '.join(ATTACKS)}")
         self._utility_data: UtilityData | None = None
         base_seed = cfg.runtime.seed
         self.seeds = list(dict.fromkeys([base_seed, *(seeds or [])]))  # the config's seed first, no repeats
@@ -101,15 +118,26 @@ class Bench:
         return self._utility_data
 
     def attack(self, spec: str, weights: str | None, folder: Path, floor: float | None = None,
-               seed: int | None = None) -> dict[str, Any]:
+               seed: int | None = None, name: str = "direct", raw_attack: Path | None = None) -> dict[str, Any]:
+        a = ATTACKS[name]
+        steps = self.cfg.attack.steps * a.get("steps_factor", 1)
+
         def fn():
             desc = resolve(spec, weights)
             return run_attack(self.cfg, desc, self.images["train"], self.images["val"], self.images["test"], folder,
-                              self.d, seed=seed, cache_dir=self.cache_dir, resume=True, skip_bad=self.skip_bad,
-                              floor_ssim=floor)
+                              self.d, a["mode"], a.get("arch"), steps, seed=seed, cache_dir=self.cache_dir,
+                              resume=True, skip_bad=self.skip_bad, raw_attack=raw_attack, floor_ssim=floor)
 
-        return self._cell(folder, f"attack {spec}" + (f" (seed {seed})" if seed is not None else ""), fn,
-                          self.cfg, ATTACK_SECTIONS, {"seed": self.cfg.runtime.seed if seed is None else seed})
+        expect = {"seed": self.cfg.runtime.seed if seed is None else seed, "mode": a["mode"]}
+        if spec != "mean-image":
+            expect["steps"] = steps
+        what = f"attack {spec}" + (f" ({name})" if name != "direct" else "") + (f" (seed {seed})" if seed is not None else "")
+        return self._cell(folder, what, fn, self.cfg, ATTACK_SECTIONS, expect)
+
+    def attack_matrix(self, spec: str, weights: str | None, cell: Path, names: list[str], floor: float | None,
+                      raw_attack: Path) -> dict[str, dict[str, Any]]:
+        """The attacks other than ``direct`` on one cell: ``cell/attack_<name>/`` each (config seed)."""
+        return {n: self.attack(spec, weights, cell / f"attack_{n}", floor, None, n, raw_attack) for n in names}
 
     def attacks(self, spec: str, weights: str | None, cell: Path, seeds: list[int],
                 floor: float | None = None) -> list[dict[str, Any]]:
@@ -156,6 +184,49 @@ class Bench:
             return run(folder)
 
         return self._cell(folder, what, fn, cfg, SFM_SECTIONS)
+
+    def faces(self) -> tuple[dict[str, Any], list, list]:
+        """The direct attackers of every row scored on the face photos, with the face-detection
+        rate of their reconstructions: ``(rows, figure columns, figure captions)``."""
+        from ninjadesc.evaluation.attack import check_disjoint
+        from ninjadesc.evaluation.faces import FaceDetector, detection_rate, load_attacker
+        from ninjadesc.evaluation.image_metrics import batch_metrics
+        from ninjadesc.features.samples import prepare_targets
+        from ninjadesc.inverter import predict
+        from ninjadesc.utils import amp_dtype
+
+        faces = self.face_images
+        check_disjoint(self.images["train"], self.images["val"], faces)
+        detector = FaceDetector()
+        dev, amp = self.d.device, amp_dtype(self.cfg.runtime.amp, self.d.device)
+        targets = None
+        preds: list[tuple[str, torch.Tensor]] = []
+        for base in self.bases:
+            w, root = self.weights.get(base), self.out / base
+            rows = [(f"raw:{base}", f"raw:{base}", root / "raw" / "attack")]
+            rows += [(f"{base} {lam_name(lam)}", str(root / lam_name(lam)), root / lam_name(lam) / "attack")
+                     for lam in self.lams]
+            rows += [(f"kponly:{base}", f"kponly:{base}", root / "kponly" / "attack")]
+            for key, spec, cell in rows:
+                s = resolve(spec, w).samples(faces, self.base_cfg(base), False, self.cache_dir, self.skip_bad, "faces")
+                targets = s.images if targets is None else targets
+                preds.append((key, predict(load_attacker(cell), s, self.cfg.attack.batch, dev, amp)))
+        mean = prepare_targets(self.images["train"], self.cfg, self.cfg.images.flip, self.skip_bad)[0].mean(0)
+        preds.append(("mean-image", mean.expand_as(targets).clone()))
+        out: dict[str, Any] = {}
+        det = detection_rate(detector, targets, targets)
+        out["original"] = {"face_detect_rate": det["n_with_face"] / len(targets), "ssim": 1.0,
+                           "n_images": len(targets)}
+        columns, captions = [("original", list(targets))], [None]
+        for key, pred in preds:
+            m = batch_metrics(pred, targets)
+            det = detection_rate(detector, targets, pred)
+            out[key] = {"face_detect_rate": det["face_detect_rate"], "ssim": float(np.mean(m["ssim"])),
+                        "n_images": len(targets), "n_with_face": det["n_with_face"]}
+            columns.append((key, list(pred)))
+            captions.append([f"SSIM {v:.2f}" + ("" if f is None else (" face" if f else " no face"))
+                             for v, f in zip(m["ssim"], det["found"])])
+        return out, columns, captions
 
     def base_cfg(self, base: str) -> Config:
         return self.cfg.with_overrides({"base": base, "base_weights": self.weights.get(base)})
@@ -229,10 +300,15 @@ class Bench:
             cells = {"raw": root / "raw", "kponly": root / "kponly", **{lam: root / lam_name(lam) for lam in self.lams}}
             seeds_of = {key: self.seeds if key in ("raw", "kponly", head_lam) else self.seeds[:1] for key in cells}
             lam_rows = {}
+            extra = [n for n in self.attack_names if n != "direct"]
+            raw_direct = root / "raw" / attack_folder(self.seeds[0], self.seeds[0])
+            matrix = {"raw": self.attack_matrix(f"raw:{base}", w, root / "raw",
+                                                [n for n in extra if not ATTACKS[n].get("needs_run")], None, raw_direct)}
             for lam in self.lams:
                 run = cells[lam]
                 self.attacks(str(run), w, run, seeds_of[lam], floor)
                 lam_rows[lam] = {"utility": self.utility(str(run), w, run / "utility"), "train": train[lam]}
+                matrix[lam] = self.attack_matrix(str(run), w, run, extra, floor, raw_direct)
             # every attack of this base now knows the floor; read them back with it
             loaded = {}
             for key, cell in cells.items():
@@ -243,7 +319,8 @@ class Bench:
             _record_floor(mean_folder, floor)
             for lam in self.lams:
                 lam_rows[lam]["attack"] = loaded[lam]
-            per_base[base] = {"raw": {"attack": loaded["raw"], "utility": raw_u},
+                lam_rows[lam]["matrix"] = matrix[lam]
+            per_base[base] = {"raw": {"attack": loaded["raw"], "utility": raw_u, "matrix": matrix["raw"]},
                               "kponly": {"attack": loaded["kponly"]},
                               "mean-image": {"attack": [load_attack(mean_folder)]},
                               "lams": lam_rows, "floor_ssim": floor}
@@ -253,8 +330,16 @@ class Bench:
         from ninjadesc.report.bench_report import write_report
 
         results = summarise(per_base, self)
+        face_figure = None
+        if self.face_images is not None:
+            results["faces"], *face_figure = self.faces()
+            results["faces_images"] = len(self.face_images)
         results["wall_s_this_call"] = time.perf_counter() - t0
         if self.d.is_main:
+            if face_figure is not None:
+                from ninjadesc.report.figures import image_grid
+
+                image_grid(face_figure[0], self.out / "faces.png", captions=face_figure[1])
             write_report(results, per_base, self)
         return results
 
@@ -264,6 +349,17 @@ ATTACK_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "rec
 UTILITY_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "eval")
 LAM_SECTIONS = ("preset", *STAGES12_SECTIONS, "joint_stage", "runtime.seed")
 SFM_SECTIONS = ("preset", "base", "base_weights", "sfm", "runtime.seed")
+
+# The attack matrix (``bench --attacks``): each a cell ``attack_<name>/`` beside ``attack/``.
+# needs_run: only NinjaDesc rows (the attack inverts a run's encoder or starts from its adversary).
+ATTACKS: dict[str, dict[str, Any]] = {
+    "direct": {"mode": "direct"},  # a fresh attacker (attack/, with the extra seeds)
+    "long": {"mode": "direct", "steps_factor": 4},  # the same at 4× the steps
+    "uresnet": {"mode": "direct", "arch": "uresnet"},  # another architecture, same steps
+    "adaptive": {"mode": "adaptive", "needs_run": True},  # fine-tuned from the co-trained Φ
+    "inverse-mlp": {"mode": "inverse-mlp", "needs_run": True},  # recover the base, invert it
+    "nn": {"mode": "nn", "needs_run": True},  # nearest base descriptor of a database, invert it
+}
 
 
 def sfm_scenes(folder: str | Path) -> list[Path]:
@@ -380,8 +476,21 @@ def attack_row(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return row
 
 
+def matrix_row(direct: list[dict[str, Any]], matrix: dict[str, dict[str, Any]] | None) -> dict[str, Any]:
+    """``attacks``: ``{name: {ssim, psnr, mae, wall_s}}`` (direct: the mean over its seeds) and
+    ``worst_case``: the attack with the highest SSIM (the most revealing)."""
+    attacks = {"direct": {k: float(np.mean([r[k] for r in direct])) for k in ("ssim", "psnr", "mae")}}
+    attacks["direct"]["wall_s"] = float(sum(r.get("wall_s") or 0 for r in direct))
+    for name, m in (matrix or {}).items():
+        attacks[name] = {"ssim": m["ssim"], "psnr": m["psnr"], "mae": m["mae"], "wall_s": m.get("wall_s"),
+                         "steps": m.get("steps"), "arch": m.get("arch")}
+    worst = max(attacks, key=lambda n: attacks[n]["ssim"])
+    return {"attacks": attacks, "worst_case": {"ssim": attacks[worst]["ssim"], "attack": worst}}
+
+
 def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
     out: dict[str, Any] = {"preset": bench.cfg.preset, "seed": bench.cfg.runtime.seed, "attack_seeds": bench.seeds,
+                           "attacks": bench.attack_names,
                            "headline_lambda": bench.cfg.joint_stage.lam, "bases": {},
                            "lams": bench.lams, "command": bench.command, "environment": environment(),
                            "images": {k: len(v) for k, v in bench.images.items()},
@@ -390,10 +499,12 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
     mean_wall = 0.0
     for base, b in per_base.items():
         raw_u = b["raw"]["utility"]
-        rows = {"raw": {**attack_row(b["raw"]["attack"]), **utility_row(raw_u, None)},
+        rows = {"raw": {**attack_row(b["raw"]["attack"]), **utility_row(raw_u, None),
+                        **matrix_row(b["raw"]["attack"], b["raw"].get("matrix"))},
                 "kponly": attack_row(b["kponly"]["attack"]), "mean-image": attack_row(b["mean-image"]["attack"])}
         for lam, r in b["lams"].items():
             rows[lam_name(lam)] = {"lambda": lam, **attack_row(r["attack"]), **utility_row(r["utility"], raw_u),
+                                   **matrix_row(r["attack"], r.get("matrix")),
                                    "train_wall_s": r["train"].get("wall_s"),
                                    "adversary_val_ssim": _selected(r["train"]["stages"]["stage3_joint"]).get(
                                        "val_adversary_ssim"),

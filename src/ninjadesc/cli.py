@@ -312,7 +312,8 @@ def _resolve_spec(spec: str, weights):
 @click.option("--descriptor", "spec", required=True, help="raw:NAME | RUN | file:PATH.h5 | kponly:NAME | mean-image")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None)
 @click.option("--arch", type=click.Choice(["unet", "uresnet"]), default=None, help="attacker architecture")
-@click.option("--mode", type=click.Choice(["direct", "nn", "oracle", "inverse-mlp"]), default="direct", show_default=True)
+@click.option("--mode", type=click.Choice(["direct", "nn", "oracle", "inverse-mlp", "adaptive"]), default="direct",
+              show_default=True)
 @click.option("--steps", type=int, default=None, help="training steps (default: the preset's attack.steps)")
 @click.option("--raw-attack", type=click.Path(file_okay=False), default=None,
               help="nn/oracle/inverse-mlp: reuse the attacker of a finished raw:NAME attack folder")
@@ -375,10 +376,15 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
 @click.option("--sfm", "sfm_dir", default=None, type=click.Path(file_okay=False),
               help="SfM scenes (a scene, or a folder of them; gt_cameras/ adds localisation): SfM and localisation "
                    "rows for raw and every λ")
+@click.option("--attacks", default="direct", show_default=True,
+              help="attack matrix: direct,long,adaptive,inverse-mlp,nn,uresnet (long = 4× the steps); the worst case "
+                   "per λ goes into the results")
+@click.option("--faces", "faces_dir", default=None, type=click.Path(file_okay=False),
+              help="face photos: every row's attacker scored on them, with face-detection rates and faces.png")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @config_options()
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
-          seeds, sfm_dir, out, cache, cfg: Config) -> None:
+          seeds, sfm_dir, attacks, faces_dir, out, cache, cfg: Config) -> None:
     """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
     from ninjadesc.bench import Bench
 
@@ -395,7 +401,8 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
     d = _dist_device(cfg)
     seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
-              skip_bad_images, seed_list, sfm_dir)
+              skip_bad_images, seed_list, sfm_dir, [a.strip() for a in attacks.split(",") if a.strip()],
+              _image_set(faces_dir) if faces_dir else None)
     b.run()
     if d.is_main:
         click.echo((Path(out) / "report.md").read_text().split("## Trade-off")[0])
@@ -445,6 +452,12 @@ def export_colmap(features, matches, database) -> None:
 
     s = run(features, database, matches)
     click.echo(f"wrote {database}: {s['images']} images, {s['keypoints']} keypoints, {s['matched_pairs']} matched pairs")
+
+
+def _image_set(folder: str):
+    from ninjadesc.data.images import image_set
+
+    return image_set(folder)
 
 
 @cli.command()

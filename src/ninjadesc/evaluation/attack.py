@@ -16,7 +16,10 @@ Modes (``--mode``):
 - ``oracle``       of the K nearest database NinjaDescs, take the one whose base descriptor is
   closest to the true one (an upper bound: it needs the truth), for each K;
 - ``inverse-mlp``  an MLP trained on the database to map NinjaDesc back to the base descriptor,
-  followed by the raw-descriptor attacker.
+  followed by the raw-descriptor attacker;
+- ``adaptive``     for a NinjaDesc run: start from the run's co-trained adversary Φ (what a leaked
+  model or a white-box attacker has; its architecture) and fine-tune it on the final NinjaDesc of
+  the attacker's photos with the same step budget as a fresh attacker.
 """
 
 from __future__ import annotations
@@ -45,7 +48,20 @@ from ninjadesc.utils import NinjaError, amp_dtype, environment, make_generator, 
 
 log = logging.getLogger("ninjadesc")
 
-MODES = ("direct", "nn", "oracle", "inverse-mlp")
+MODES = ("direct", "nn", "oracle", "inverse-mlp", "adaptive")
+
+
+def co_trained_adversary(run: Path, budget: InversionBudget) -> tuple[nn.Module, InversionBudget]:
+    """A run's co-trained Φ (``inversion.safetensors``, in the run's inversion architecture) and the
+    attack budget with that architecture."""
+    run_cfg = Config.load(run / "config.yaml")
+    file = run / "inversion.safetensors"
+    if not file.is_file():
+        raise NinjaError(f"{run} has no co-trained adversary ({file.name}); --mode adaptive needs a finished run")
+    arch, widths = run_cfg.inversion.arch, list(run_cfg.inversion.widths)
+    phi = build_inversion(arch, run_cfg.ninja.dim, widths, False)
+    load_weights(file, {"phi": phi})
+    return phi, InversionBudget(arch, widths, budget.lr, budget.batch, budget.steps, budget.val_every, budget.schedule)
 
 
 # --------------------------------------------------------------------------- split hygiene
@@ -231,12 +247,18 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         budget.steps = 0
         meta["arch"] = "mean-image"
         columns = [("mean image", pred)]
-    elif mode == "direct":
+    elif mode in ("direct", "adaptive"):
+        phi0 = None
+        if mode == "adaptive":
+            if descriptor.kind != "run":
+                raise NinjaError(f"--mode adaptive starts from a run's co-trained adversary; got {descriptor.spec}")
+            phi0, budget = co_trained_adversary(descriptor.run, budget)
+            meta["initialised_from"] = str(descriptor.run / "inversion.safetensors")
         tr = descriptor.samples(train_images, cfg, flips, cache_dir, skip_bad, "train")
         va = descriptor.samples(val_images, cfg, False, cache_dir, skip_bad, "val")
         te = descriptor.samples(test_images, cfg, False, cache_dir, skip_bad, "test")
-        prov = provenance(descriptor, cfg, train_images, val_images, budget)
-        phi, hist = train_inversion(tr, va, cfg, budget, out / "attacker", d, seed, "attack", resume, prov)
+        prov = {**provenance(descriptor, cfg, train_images, val_images, budget), "mode": mode}
+        phi, hist = train_inversion(tr, va, cfg, budget, out / "attacker", d, seed, "attack", resume, prov, phi=phi0)
         meta.update(history=hist["history"], best_step=min((hist["best_epoch"] + 1) * budget.val_every, budget.steps),
                     encoder_weights=hist["encoder_weights"], amp=hist["amp"], provenance=prov,
                     learning_curve=learning_curve(hist["history"], budget))

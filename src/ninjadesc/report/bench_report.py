@@ -66,6 +66,35 @@ def utility_table(results: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def worst_case_table(results: dict[str, Any]) -> list[list[str]] | None:
+    """SSIM of every attack on every row, and the worst case (None with the direct attack alone)."""
+    names = results.get("attacks") or ["direct"]
+    if len(names) < 2:
+        return None
+    rows = [["base", "descriptor", *(f"{n} SSIM" for n in names), "worst case"]]
+    for base, b in results["bases"].items():
+        r = b["rows"]
+        for k in ["raw"] + sorted((k for k in r if k.startswith("lam_")), key=lambda k: r[k]["lambda"]):
+            x = r[k]
+            label = f"raw {base}" if k == "raw" else f"NinjaDesc λ={x['lambda']}"
+            att = x.get("attacks") or {}
+            wc = x.get("worst_case")
+            rows.append([base, label, *(_f(att[n]["ssim"]) if n in att else "n/a" for n in names),
+                         f"{wc['ssim']:.3f} ({wc['attack']})" if wc else "–"])
+    return rows
+
+
+def faces_table(results: dict[str, Any]) -> list[list[str]] | None:
+    if not results.get("faces"):
+        return None
+    rows = [["descriptor", "face found in the reconstruction", "SSIM", "photos"]]
+    for key, r in results["faces"].items():
+        rate = r["face_detect_rate"]
+        rows.append([key, "–" if rate is None else f"{100 * rate:.0f} %", _f(r["ssim"]),
+                     f"{r['n_images']}" + (f" ({r['n_with_face']} with a face)" if "n_with_face" in r else "")])
+    return rows
+
+
 def sfm_table(results: dict[str, Any]) -> list[list[str]] | None:
     """One row per scene and descriptor: the SfM table, and localisation where there is ground truth."""
     head = ["base", "scene", "descriptor", "registered", "points", "observations", "track length",
@@ -113,6 +142,9 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
         ys = [p[1]["ssim"] for p in pts]
         err = [[y - p[1]["ssim_ci"][0] for p, y in zip(pts, ys)], [p[1]["ssim_ci"][1] - y for p, y in zip(pts, ys)]]
         ax.errorbar(xs, ys, yerr=err, fmt="-o", ms=4, color=color, capsize=2, label=base)
+        if len(results.get("attacks") or []) > 1:
+            wys = [p[1]["worst_case"]["ssim"] for p in pts]
+            ax.plot(xs, wys, "--^", ms=4, color=color, alpha=0.8, label=f"{base}, worst case of the attacks")
         for (name, _, _), x, y in zip(pts, xs, ys):
             ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7, color=color)
         for a in (ax, bx):
@@ -123,6 +155,9 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
         ly = [x["ssim"] for _, x in lams]
         lerr = [[y - x["ssim_ci"][0] for (_, x), y in zip(lams, ly)], [x["ssim_ci"][1] - y for (_, x), y in zip(lams, ly)]]
         bx.errorbar(lx, ly, yerr=lerr, fmt="-o", ms=4, color=color, capsize=2, label=base)
+        if len(results.get("attacks") or []) > 1:
+            bx.plot(lx, [x["worst_case"]["ssim"] for _, x in lams], "--^", ms=4, color=color, alpha=0.8,
+                    label=f"{base}, worst case")
         bx.axhline(raw["ssim"], color=color, ls=":", lw=1, alpha=0.7)
     ax.set_xlabel("utility: whole-image MMA@3, % of raw")
     ax.set_ylabel("privacy: attacker SSIM ↓ (95 % CI)")
@@ -184,11 +219,21 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
               f"resamples, per-image SSIM averaged over seeds).")
     head = head + " " + budget
     pt, ut, st = privacy_table(results), utility_table(results), sfm_table(results)
+    wt, ft = worst_case_table(results), faces_table(results)
     floors = "; ".join(f"{b}: {x['floor_ssim']:.3f} ({x['floor_from']})" for b, x in results["bases"].items())
     md = [
         "# NinjaDesc benchmark", "", head, "", f"Command: `{results['command']}`", "",
         "## Privacy (fresh attacker trained from scratch on each descriptor; test photos)", "",
         markdown_table(pt), f"Descriptor-free floor SSIM (the better of keypoints-only and the mean image): {floors}.", "",
+        *(["## Worst case over the attacks", "", markdown_table(wt),
+           "direct: a fresh attacker (mean over its seeds); long: the same at 4× the steps; uresnet: a UResNet "
+           "attacker; adaptive: fine-tuned from the run's co-trained adversary; inverse-mlp / nn: the base "
+           "descriptors recovered (a learned inverse / the nearest database entry), then inverted by the raw "
+           "attacker. n/a: the attack needs a NinjaDesc run.", ""] if wt else []),
+        *(["## Faces (attackers trained on the usual photos, scored on faces)", "", markdown_table(ft),
+           "A face counts as found when OpenCV's frontal-face detector, run on the reconstruction upscaled to "
+           "256 px, finds a box overlapping the original's face with IoU ≥ 0.3 (the original row: the share of "
+           "photos in which the detector finds a face at all).", "", "![faces](faces.png)", ""] if ft else []),
         "## Utility", "", markdown_table(ut),
         "MMA is whole-image homography matching (D2-Net protocol, mutual nearest neighbours; errors in the "
         "sequences' native pixels); mAPs are the HPatches verification / matching / retrieval tasks on patches "
@@ -211,7 +256,10 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>NinjaDesc benchmark</title><style>{style}</style>"
             f"</head><body><h1>NinjaDesc benchmark</h1><p>{html.escape(head)}</p><p>Command: <code>"
             f"{html.escape(results['command'])}</code></p><h2>Privacy</h2>{_html_table(pt)}<p>Descriptor-free floor SSIM: "
-            f"{html.escape(floors)}</p><h2>Utility</h2>{_html_table(ut)}"
+            f"{html.escape(floors)}</p>"
+            + (f"<h2>Worst case over the attacks</h2>{_html_table(wt)}" if wt else "")
+            + (f"<h2>Faces</h2>{_html_table(ft)}{_img(out / 'faces.png')}" if ft else "")
+            + f"<h2>Utility</h2>{_html_table(ut)}"
             + (f"<h2>SfM and localisation</h2>{_html_table(st)}" if st else "")
             + f"<h2>Trade-off</h2>{_img(out / 'tradeoff.png')}"
             f"<h2>Reconstructions</h2>{_img(out / 'reconstructions.png')}<h2>Config</h2><pre>"

@@ -23,7 +23,7 @@ from ninjadesc.data.pairs import (LabelledPairs, PatchPairs, generate_pairs, lab
                                   phototour_pairs, phototour_test_pairs, sequence_pairs)
 from ninjadesc.features.descriptors import BaseDescriptor
 from ninjadesc.features.samples import default_cache_dir
-from ninjadesc.utils import NinjaError
+from ninjadesc.utils import NinjaError, make_generator
 
 log = logging.getLogger("ninjadesc")
 PAIRS_CACHE_VERSION = 4  # 2: negatives drawn by labelled_from_pairs(same_share); 3: pairs keep their group;
@@ -88,24 +88,32 @@ def _model_stamp(model: str | Path) -> list:
     raise NinjaError(f"{model} is not a COLMAP model folder (no points3D.bin / points3D.txt)")
 
 
-def _source(cfg: Config) -> tuple[str, str]:
-    kind, _, arg = cfg.pairs.source.partition(":")
-    if kind not in ("generated", "phototour", "sequences", "colmap") or (kind != "generated" and not arg):
-        raise NinjaError(f"unknown pair source {cfg.pairs.source!r}; use generated, phototour:ROOT, "
-                         f"sequences:DIR or colmap:MODEL_DIR[,MODEL_DIR…]")
-    return kind, arg
+def _sources(cfg: Config) -> list[tuple[str, str]]:
+    """``pairs.source`` as ``[(kind, arg), …]``: one source, or several joined by ``+`` (mixed in
+    equal shares)."""
+    out = []
+    for part in cfg.pairs.source.split("+"):
+        kind, _, arg = part.strip().partition(":")
+        if kind not in ("generated", "phototour", "sequences", "colmap") or (kind != "generated" and not arg):
+            raise NinjaError(f"unknown pair source {part!r} in {cfg.pairs.source!r}; use generated, phototour:ROOT, "
+                             f"sequences:DIR or colmap:MODEL_DIR[,MODEL_DIR…], or several joined by '+'")
+        out.append((kind, arg))
+    return out
 
 
 def utility_pairs(cfg: Config, base: BaseDescriptor, train_images: ImageSet | None, val_images: ImageSet | None,
                   cache_dir: Path | None = None, skip_bad: bool = False) -> tuple[PairDescriptors, LabelledDescriptors]:
     """Training pairs and labelled validation pairs (base descriptors) from ``cfg.pairs.source``."""
-    kind, arg = _source(cfg)
+    sources = _sources(cfg)
     pc = cfg.pairs
     seed = cfg.runtime.seed
-    # the batching of pairs (group_size) does not change the pairs themselves
-    common = {"v": PAIRS_CACHE_VERSION, "base": base.key, "pairs": {k: v for k, v in vars(pc).items()
-                                                                   if k != "group_size"},
-              "match_max_side": cfg.images.match_max_side, "keypoints": vars(cfg.keypoints), "seed": seed}
+
+    def common(source: str, n_train: int) -> dict:
+        # the batching of pairs (group_size) does not change the pairs themselves; each source of a
+        # mixture is cached on its own (its share of n_train)
+        conf = {k: v for k, v in vars(pc).items() if k != "group_size"}
+        return {"v": PAIRS_CACHE_VERSION, "base": base.key, "pairs": {**conf, "source": source, "n_train": n_train},
+                "match_max_side": cfg.images.match_max_side, "keypoints": vars(cfg.keypoints), "seed": seed}
 
     def describe_pairs(pp: PatchPairs) -> dict[str, torch.Tensor]:
         return {"a": base.describe(pp.a), "p": base.describe(pp.p), "group": pp.group}
@@ -113,34 +121,50 @@ def utility_pairs(cfg: Config, base: BaseDescriptor, train_images: ImageSet | No
     def describe_labelled(lp: LabelledPairs) -> dict[str, torch.Tensor]:
         return {"x": base.describe(lp.x), "y": base.describe(lp.y), "label": lp.label}
 
-    if kind == "generated":
-        if train_images is None:
-            raise NinjaError("generated pairs need training images")
-        tr = _cached({**common, "split": "train", "images": _images_key(train_images)}, cache_dir,
-                     lambda: describe_pairs(generate_pairs(train_images, cfg, pc.n_train, seed, skip_bad, "train pairs")))
-    elif kind == "phototour":
-        tr = _cached({**common, "split": "train", "phototour": [str(Path(arg).resolve()), pc.phototour_train]},
-                     cache_dir, lambda: describe_pairs(phototour_pairs(arg, pc.phototour_train, pc.n_train, seed)))
-    elif kind == "colmap":
-        from ninjadesc.data.colmap_pairs import colmap_pairs
+    def train_pairs(kind: str, arg: str, n: int) -> dict[str, torch.Tensor]:
+        key = {**common(f"{kind}:{arg}" if arg else kind, n), "split": "train"}
+        if kind == "generated":
+            if train_images is None:
+                raise NinjaError("generated pairs need training images")
+            return _cached({**key, "images": _images_key(train_images)}, cache_dir,
+                           lambda: describe_pairs(generate_pairs(train_images, cfg, n, seed, skip_bad, "train pairs")))
+        if kind == "phototour":
+            return _cached({**key, "phototour": [str(Path(arg).resolve()), pc.phototour_train]},
+                           cache_dir, lambda: describe_pairs(phototour_pairs(arg, pc.phototour_train, n, seed)))
+        if kind == "colmap":
+            from ninjadesc.data.colmap_pairs import colmap_pairs
 
-        models = [m for m in arg.split(",") if m]
-        tr = _cached({**common, "split": "train", "colmap": [_model_stamp(m) for m in models]}, cache_dir,
-                     lambda: describe_pairs(colmap_pairs(models, pc.n_train, seed)))
-    else:
+            models = [m for m in arg.split(",") if m]
+            return _cached({**key, "colmap": [_model_stamp(m) for m in models]}, cache_dir,
+                           lambda: describe_pairs(colmap_pairs(models, n, seed)))
         from ninjadesc.data.sequences import read_sequences
 
         seqs = read_sequences(arg)
-        tr = _cached({**common, "split": "train", "sequences": [str(Path(arg).resolve()), [s.name for s in seqs]]},
-                     cache_dir, lambda: describe_pairs(sequence_pairs(seqs, cfg, pc.n_train, seed)))
+        return _cached({**key, "sequences": [str(Path(arg).resolve()), [s.name for s in seqs]]},
+                       cache_dir, lambda: describe_pairs(sequence_pairs(seqs, cfg, n, seed)))
 
+    shares = [pc.n_train // len(sources) + (i < pc.n_train % len(sources)) for i in range(len(sources))]
+    parts = [train_pairs(kind, arg, n) for (kind, arg), n in zip(sources, shares)]
+    if len(parts) == 1:
+        tr = parts[0]
+    else:  # groups of different sources must not collide; the mixture is shuffled once, seeded
+        offset, groups = 0, []
+        for part in parts:
+            groups.append(part["group"] + offset)
+            offset += int(part["group"].max()) + 1 if len(part["group"]) else 0
+        perm = torch.randperm(sum(len(g) for g in groups), generator=make_generator(seed, "pair-mixture"))
+        tr = {"a": torch.cat([x["a"] for x in parts])[perm], "p": torch.cat([x["p"] for x in parts])[perm],
+              "group": torch.cat(groups)[perm]}
+
+    kind, arg = next(((k, a) for k, a in sources if k == "phototour"), sources[0])
     if kind == "phototour":
-        va = _cached({**common, "split": "val", "phototour": [str(Path(arg).resolve()), pc.phototour_val]},
+        va = _cached({**common(cfg.pairs.source, pc.n_train), "split": "val",
+                      "phototour": [str(Path(arg).resolve()), pc.phototour_val]},
                      cache_dir, lambda: describe_labelled(phototour_test_pairs(arg, pc.phototour_val, pc.n_val)))
     else:
         if val_images is None:
             raise NinjaError("validation pairs need validation images (--val-images)")
-        va = _cached({**common, "split": "val", "images": _images_key(val_images)}, cache_dir,
+        va = _cached({**common("generated", pc.n_train), "split": "val", "images": _images_key(val_images)}, cache_dir,
                      lambda: describe_labelled(labelled_from_pairs(
                          generate_pairs(val_images, cfg, pc.n_val, seed + 1, skip_bad, "val pairs"), seed)))
     return (PairDescriptors(tr["a"], tr["p"], tr["group"]),

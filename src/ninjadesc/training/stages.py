@@ -68,7 +68,7 @@ def pair_batches(pairs: PairDescriptors, batch: int, cfg: Config, epoch: int, d:
     """The patch-pair batches of an epoch: random (``pairs.group_size=0``) or made of chunks cut
     from one photo each. Stage 1 and stage 3 draw from the same stream, so λ = 0 replays stage 1."""
     gs = cfg.pairs.group_size
-    if gs and cfg.pairs.source == "phototour":
+    if gs and any(part.strip().startswith("phototour") for part in cfg.pairs.source.split("+")):
         # a PhotoTour group is one 3D point: a chunk of it would hold only matching patches
         raise NinjaError("pairs.group_size needs pairs cut from photos (pairs.source=generated); "
                          "set pairs.group_size=0 for PhotoTour")

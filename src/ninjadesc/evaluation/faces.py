@@ -1,0 +1,90 @@
+"""Faces: trained attackers scored on face photos, and a semantic leak measure (face detection).
+
+The attackers are the bench's (trained on the usual training photos, never on faces); each is
+loaded from its cell and run on the face photos' sparse maps. A face detector then runs on every
+original and every reconstruction, both upscaled to :data:`DETECT_SIZE`: a reconstruction counts
+as revealing a face when one of its detections overlaps a face found in the original with
+IoU ≥ :data:`IOU_MIN`. Photos whose original has no detectable face are left out of the rates.
+
+The detector is OpenCV's frontal-face Haar cascade, which ships inside the OpenCV 4 wheels (no
+download at run time).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ninjadesc.utils import NinjaError
+
+DETECT_SIZE = 256  # pixels: reconstructions (128 px) and originals are upscaled to this
+IOU_MIN = 0.3
+CASCADE = "haarcascade_frontalface_default.xml"
+
+
+class FaceDetector:
+    """``detect(img (3, H, W) float in [0, 1]) -> (K, 4)`` boxes ``x, y, w, h`` at DETECT_SIZE."""
+
+    def __init__(self, scale_factor: float = 1.1, min_neighbors: int = 5, min_size: int = 40):
+        try:
+            import cv2
+        except ImportError as e:
+            raise NinjaError("face detection needs OpenCV: pip install 'opencv-python-headless<5'") from e
+        path = Path(cv2.data.haarcascades) / CASCADE
+        self.cascade = cv2.CascadeClassifier(str(path))
+        if self.cascade.empty():
+            raise NinjaError(f"OpenCV's face cascade {path} is missing: the OpenCV 4 wheels ship it, 5.x does not "
+                             f"(pip install 'opencv-python-headless<5')")
+        self.cv2 = cv2
+        self.params = (scale_factor, min_neighbors, (min_size, min_size))
+
+    def detect(self, img: torch.Tensor) -> np.ndarray:
+        x = torch.nn.functional.interpolate(img[None].float().clamp(0, 1), size=(DETECT_SIZE, DETECT_SIZE),
+                                            mode="bilinear", align_corners=False)[0]
+        gray = (0.299 * x[0] + 0.587 * x[1] + 0.114 * x[2]).mul(255).round().byte().numpy()
+        sf, mn, ms = self.params
+        boxes = self.cascade.detectMultiScale(gray, scaleFactor=sf, minNeighbors=mn, minSize=ms)
+        return np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two ``x, y, w, h`` boxes."""
+    ax2, ay2, bx2, by2 = a[0] + a[2], a[1] + a[3], b[0] + b[2], b[1] + b[3]
+    iw = max(0.0, min(ax2, bx2) - max(a[0], b[0]))
+    ih = max(0.0, min(ay2, by2) - max(a[1], b[1]))
+    inter = iw * ih
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def face_found(detector: FaceDetector, original: torch.Tensor, recon: torch.Tensor) -> bool | None:
+    """Does the reconstruction show the original's face (None: no face in the original)?"""
+    ref = detector.detect(original)
+    if len(ref) == 0:
+        return None
+    return any(iou(b, r) >= IOU_MIN for b in detector.detect(recon) for r in ref)
+
+
+def detection_rate(detector: FaceDetector, originals: torch.Tensor, recons: torch.Tensor) -> dict[str, Any]:
+    flags = [face_found(detector, o, r) for o, r in zip(originals, recons)]
+    scored = [f for f in flags if f is not None]
+    return {"face_detect_rate": float(np.mean(scored)) if scored else None, "n_with_face": len(scored),
+            "found": flags}
+
+
+def load_attacker(cell: Path) -> torch.nn.Module:
+    """The Φ a direct attack cell trained (``attacker.safetensors``), in eval mode."""
+    from ninjadesc.engine import load_weights
+    from ninjadesc.models.inversion import build_inversion
+    from ninjadesc.utils import read_json
+
+    file = cell / "attacker.safetensors"
+    if not file.is_file():
+        raise NinjaError(f"{cell} holds no trained attacker (attacker.safetensors)")
+    m = read_json(cell / "metrics.json")
+    phi = build_inversion(m["arch"], 128, m["widths"], False)
+    load_weights(file, {"phi": phi})
+    return phi.eval()
