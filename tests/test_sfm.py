@@ -117,6 +117,9 @@ def test_sfm_registers_a_real_scene_and_matches_ground_truth(small_scene, tmp_pa
     assert rec.num_reg_images() == m["registered_images"]
     with pycolmap.Database.open(str(tmp_path / "sfm" / "database.db")) as db:
         assert db.num_images() == 5 and db.num_verified_image_pairs() >= 4
+    again = run_sfm(tiny(), small_scene, "raw:sift", tmp_path / "again", small_scene / "gt")  # deterministic
+    for key in ("registered_images", "points3d", "observations", "mean_reprojection_error", "median_position_error_m"):
+        assert again[key] == m[key], key
 
 
 @pytest.mark.shared

@@ -190,7 +190,7 @@ class SfmConf:
     align_max_error_m: float = 0.5  # RANSAC inlier threshold of the similarity to the ground-truth centres
     pose_max_error_px: float = 12.0  # absolute-pose RANSAC threshold (pixels of the original image)
     query_every: int = 4  # localize: every K-th image (sorted by name) is a query
-    threads: int = 0  # COLMAP's threads (0: all cores)
+    threads: int = 1  # COLMAP's threads: 1 is deterministic; more (0: all cores) is faster but varies run to run
 
 
 @dataclass

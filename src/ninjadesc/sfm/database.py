@@ -9,7 +9,7 @@ import numpy as np
 from ninjadesc.utils import NinjaError
 
 
-def _pycolmap():
+def require_pycolmap():
     try:
         import pycolmap
     except ImportError as e:  # a dependency, but say what to do if it is missing
@@ -45,7 +45,7 @@ def write_database(path: str | Path, sizes: dict[str, tuple[int, int]], keypoint
     per image (default: :func:`default_camera`); ``shapes`` the keypoints' affine frames
     ``(N, 2, 2)`` in kornia's convention, stored as COLMAP's affine keypoints
     ``(x, y, a11, a12, a21, a22)`` (divided by :data:`LAF_PER_SIGMA`). Returns ``{name: image_id}``."""
-    pc = _pycolmap()
+    pc = require_pycolmap()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
@@ -86,10 +86,13 @@ def write_pairs_file(path: str | Path, pairs: list[tuple[str, str]]) -> None:
     Path(path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
 
 
-def verify(database: str | Path, pairs_file: str | Path) -> int:
-    """COLMAP's two-view geometric verification of the listed pairs; returns the verified pairs."""
-    pc = _pycolmap()
-    pc.verify_matches(str(database), str(pairs_file), pc.TwoViewGeometryOptions())
+def verify(database: str | Path, pairs_file: str | Path, seed: int = 0) -> int:
+    """COLMAP's two-view geometric verification of the listed pairs (RANSAC seeded); returns the
+    verified pairs."""
+    pc = require_pycolmap()
+    opts = pc.TwoViewGeometryOptions()
+    opts.ransac.random_seed = seed
+    pc.verify_matches(str(database), str(pairs_file), opts)
     with pc.Database.open(str(database)) as db:
         return int(db.num_verified_image_pairs())
 

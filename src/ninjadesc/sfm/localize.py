@@ -23,7 +23,7 @@ import numpy as np
 from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
 from ninjadesc.evaluation.spec import resolve
-from ninjadesc.sfm.database import _pycolmap, pinhole, verify, write_database, write_pairs_file
+from ninjadesc.sfm.database import require_pycolmap, pinhole, verify, write_database, write_pairs_file
 from ninjadesc.sfm.features import extract_scene, scene_images
 from ninjadesc.sfm.gt import pose_summary, read_gt, rotation_error_deg
 from ninjadesc.sfm.matching import exhaustive_pairs, match_descriptors
@@ -48,7 +48,7 @@ def split_queries(names: list[str], every: int) -> tuple[list[str], list[str]]:
 
 def triangulate_map(db: Path, root: Path, out: Path, ids: dict[str, int], feats: dict, gt: dict, cfg: Config):
     """The mapping images' points triangulated with their ground-truth poses fixed."""
-    pc = _pycolmap()
+    pc = require_pycolmap()
     rec = pc.Reconstruction()
     with pc.Database.open(str(db)) as database:
         cameras = {c.camera_id: c for c in database.read_all_cameras()}
@@ -79,7 +79,7 @@ def map_descriptors(rec, ids: dict[str, int], feats: dict) -> tuple[np.ndarray, 
 
 
 def localize_query(feat, cam, map_desc: np.ndarray, map_xyz: np.ndarray, cfg: Config) -> dict[str, Any]:
-    pc = _pycolmap()
+    pc = require_pycolmap()
     m = match_descriptors(feat.descriptors, map_desc, cfg.sfm.ratio)
     res: dict[str, Any] = {"matches_2d3d": int(len(m)), "num_inliers": 0, "localized": False}
     if len(m) < MIN_2D3D:
@@ -101,7 +101,7 @@ def localize_query(feat, cam, map_desc: np.ndarray, map_xyz: np.ndarray, cfg: Co
 
 def run_localize(cfg: Config, images: str | Path, gt_dir: str | Path, spec: str, out: str | Path,
                  query_every: int | None = None, weights: str | Path | None = None) -> dict[str, Any]:
-    pc = _pycolmap()
+    pc = require_pycolmap()
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -119,7 +119,7 @@ def run_localize(cfg: Config, images: str | Path, gt_dir: str | Path, spec: str,
     ids = write_database(db, {n: feats[n].image_size for n in mapping}, {n: feats[n].keypoints for n in mapping},
                          matches, {n: pinhole(gt[n].K) for n in mapping})
     write_pairs_file(out / "pairs.txt", list(matches))
-    verified = verify(db, out / "pairs.txt") if matches else 0
+    verified = verify(db, out / "pairs.txt", cfg.runtime.seed) if matches else 0
     rec = triangulate_map(db, root, out / "map", ids, feats, gt, cfg)
     map_desc, map_xyz, _ = map_descriptors(rec, ids, feats)
     per_query: dict[str, Any] = {}

@@ -17,7 +17,7 @@ import numpy as np
 from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
 from ninjadesc.evaluation.spec import resolve
-from ninjadesc.sfm.database import _pycolmap, verify, write_database, write_pairs_file
+from ninjadesc.sfm.database import require_pycolmap, verify, write_database, write_pairs_file
 from ninjadesc.sfm.features import extract_scene, scene_images
 from ninjadesc.sfm.gt import GtCamera, pose_summary, read_gt, rotation_error_deg
 from ninjadesc.sfm.matching import exhaustive_pairs, match_descriptors, read_pairs
@@ -39,10 +39,10 @@ def match_scene(feats: dict, pairs: list[tuple[str, str]], cfg: Config) -> dict[
 
 
 def mapper_options(cfg: Config):
-    pc = _pycolmap()
+    pc = require_pycolmap()
     opts = pc.IncrementalPipelineOptions()
-    opts.num_threads = cfg.sfm.threads or -1
-    opts.random_seed = cfg.runtime.seed
+    opts.num_threads = cfg.sfm.threads or -1  # COLMAP: -1 = all cores
+    opts.random_seed = opts.mapper.random_seed = opts.triangulation.random_seed = cfg.runtime.seed
     opts.min_model_size = MIN_MODEL_SIZE
     return opts
 
@@ -64,7 +64,7 @@ def camera_pose(image) -> tuple[np.ndarray, np.ndarray]:
 def align_and_score(rec, gt: dict[str, GtCamera], cfg: Config) -> dict[str, Any]:
     """Align a model to the ground-truth centres (robust similarity) and score every GT image;
     images the model did not register are failures."""
-    pc = _pycolmap()
+    pc = require_pycolmap()
     reg = {im.name: im for im in rec.images.values() if im.has_pose}
     common = [n for n in gt if n in reg]
     res: dict[str, Any] = {"aligned": False, "aligned_on": len(common)}
@@ -91,7 +91,7 @@ def align_and_score(rec, gt: dict[str, GtCamera], cfg: Config) -> dict[str, Any]
 
 def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir: str | Path | None = None,
             pairs_file: str | Path | None = None, weights: str | Path | None = None) -> dict[str, Any]:
-    pc = _pycolmap()
+    pc = require_pycolmap()
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -106,7 +106,7 @@ def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir:
     write_database(db, {n: f.image_size for n, f in feats.items()}, {n: f.keypoints for n, f in feats.items()},
                    matches, shapes=frames)
     write_pairs_file(out / "pairs.txt", list(matches))
-    verified = verify(db, out / "pairs.txt") if matches else 0
+    verified = verify(db, out / "pairs.txt", cfg.runtime.seed) if matches else 0
     t_map = time.perf_counter()
     sparse = out / "sparse"
     sparse.mkdir(exist_ok=True)
