@@ -87,6 +87,8 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
         assert wc["ssim"] == max(a["ssim"] for a in rows[k]["attacks"].values())
         assert rows[k]["attacks"][wc["attack"]]["ssim"] == wc["ssim"]
         assert all({"ssim", "psnr", "mae"} <= set(a) for a in rows[k]["attacks"].values())
+    matrix_s = sum(a["wall_s"] for k in ("raw", "lam_1") for n, a in rows[k]["attacks"].items() if n != "direct")
+    assert res["bases"]["sift"]["compute_s"] > matrix_s > 0  # the matrix's compute is counted
     long = json.loads((out / "sift" / "lam_1" / "attack_long" / "metrics.json").read_text())
     assert long["steps"] == 4 * res["config"]["attack"]["steps"]
     assert json.loads((out / "sift" / "lam_1" / "attack_adaptive" / "metrics.json").read_text())["mode"] == "adaptive"

@@ -526,9 +526,12 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
                                                                    for r in b["lams"].values()]
         st = b["lams"][next(iter(b["lams"]))]["train"]["stages"] if b["lams"] else {}
         walls += [st.get(k, {}).get("seconds", 0) for k in ("stage1_utility", "stage2_inversion")]
-        total += sum(walls)
+        # the attack matrix (direct is already counted) and the SfM / localisation cells
+        walls += [a.get("wall_s") or 0 for v in rows.values() for n, a in (v.get("attacks") or {}).items()
+                  if n != "direct"]
         if "sfm" in b:
             walls += [m.get("wall_s") or 0 for sc in b["sfm"].values() for r in sc.values() for m in r.values()]
+        total += sum(walls)
         out["bases"][base] = {"rows": rows, "floor_ssim": floor, "floor_from": "kponly" if rows["kponly"]["ssim"] >=
                               rows["mean-image"]["ssim"] else "mean-image", "compute_s": sum(walls)}
         if "sfm" in b:
