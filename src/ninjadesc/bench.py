@@ -54,7 +54,7 @@ from ninjadesc.evaluation.spec import resolve
 from ninjadesc.evaluation.stats import mean_ci, paired_privacy, seed_mean
 from ninjadesc.evaluation.utility import UtilityData, evaluate_utility
 from ninjadesc.training.train import STAGES12_SECTIONS, prepare, train_stage_3, train_stages_12
-from ninjadesc.utils import environment, read_json, write_json
+from ninjadesc.utils import NinjaError, environment, read_json, write_json
 
 log = logging.getLogger("ninjadesc")
 
@@ -85,8 +85,6 @@ class Bench:
         self.attack_names = list(dict.fromkeys(["direct", *(attacks or [])]))
         unknown = [a for a in self.attack_names if a not in ATTACKS]
         if unknown:
-            from ninjadesc.utils import NinjaError
-
             raise NinjaError(f"unknown attack {unknown[0]!r}; choose from {', '.join(ATTACKS)}")
         self._utility_data: UtilityData | None = None
         base_seed = cfg.runtime.seed
@@ -364,20 +362,15 @@ ATTACKS: dict[str, dict[str, Any]] = {
 
 def sfm_scenes(folder: str | Path) -> list[Path]:
     """The scenes of ``--sfm DIR``: DIR itself when it holds images, else its sub-folders that do."""
-    from ninjadesc.data.images import IMAGE_EXTENSIONS
-    from ninjadesc.utils import NinjaError
+    from ninjadesc.sfm.features import has_scene_images
 
     folder = Path(folder)
     if not folder.is_dir():
         raise NinjaError(f"--sfm {folder} is not a folder")
 
-    def has_images(d: Path) -> bool:
-        root = d / "images" if (d / "images").is_dir() else d
-        return any(p.suffix.lower() in IMAGE_EXTENSIONS for p in root.iterdir() if p.is_file())
-
-    if has_images(folder):
+    if has_scene_images(folder):
         return [folder]
-    scenes = sorted(d for d in folder.iterdir() if d.is_dir() and has_images(d))
+    scenes = sorted(d for d in folder.iterdir() if d.is_dir() and has_scene_images(d))
     if not scenes:
         raise NinjaError(f"--sfm {folder} holds no scene (a folder of images, or of images/ and gt_cameras/)")
     return scenes
@@ -476,11 +469,10 @@ def attack_row(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return row
 
 
-def matrix_row(direct: list[dict[str, Any]], matrix: dict[str, dict[str, Any]] | None) -> dict[str, Any]:
-    """``attacks``: ``{name: {ssim, psnr, mae, wall_s}}`` (direct: the mean over its seeds) and
-    ``worst_case``: the attack with the highest SSIM (the most revealing)."""
-    attacks = {"direct": {k: float(np.mean([r[k] for r in direct])) for k in ("ssim", "psnr", "mae")}}
-    attacks["direct"]["wall_s"] = float(sum(r.get("wall_s") or 0 for r in direct))
+def matrix_row(direct: dict[str, Any], matrix: dict[str, dict[str, Any]] | None) -> dict[str, Any]:
+    """``attacks``: ``{name: {ssim, psnr, mae, wall_s}}`` (direct: its :func:`attack_row`, the mean
+    over its seeds) and ``worst_case``: the attack with the highest SSIM (the most revealing)."""
+    attacks = {"direct": {k: direct[k] for k in ("ssim", "psnr", "mae", "wall_s")}}
     for name, m in (matrix or {}).items():
         attacks[name] = {"ssim": m["ssim"], "psnr": m["psnr"], "mae": m["mae"], "wall_s": m.get("wall_s"),
                          "steps": m.get("steps"), "arch": m.get("arch")}
@@ -499,12 +491,13 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
     mean_wall = 0.0
     for base, b in per_base.items():
         raw_u = b["raw"]["utility"]
-        rows = {"raw": {**attack_row(b["raw"]["attack"]), **utility_row(raw_u, None),
-                        **matrix_row(b["raw"]["attack"], b["raw"].get("matrix"))},
+        raw_att = attack_row(b["raw"]["attack"])
+        rows = {"raw": {**raw_att, **utility_row(raw_u, None), **matrix_row(raw_att, b["raw"].get("matrix"))},
                 "kponly": attack_row(b["kponly"]["attack"]), "mean-image": attack_row(b["mean-image"]["attack"])}
         for lam, r in b["lams"].items():
-            rows[lam_name(lam)] = {"lambda": lam, **attack_row(r["attack"]), **utility_row(r["utility"], raw_u),
-                                   **matrix_row(r["attack"], r.get("matrix")),
+            att = attack_row(r["attack"])
+            rows[lam_name(lam)] = {"lambda": lam, **att, **utility_row(r["utility"], raw_u),
+                                   **matrix_row(att, r.get("matrix")),
                                    "train_wall_s": r["train"].get("wall_s"),
                                    "adversary_val_ssim": _selected(r["train"]["stages"]["stage3_joint"]).get(
                                        "val_adversary_ssim"),

@@ -124,6 +124,11 @@ def config_cmd(cfg: Config) -> None:
 
 
 # --------------------------------------------------------------------------- extract / convert
+PRECISION_OPTION = click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32", show_default=True,
+                                help="NinjaNet arithmetic (BatchNorms folded; bf16: matrix products in bfloat16; "
+                                     "extract: with --run)")
+
+
 @cli.command()
 @click.option("--images", required=True, type=click.Path(), help="folder of images")
 @click.option("--base", default=None, help="base descriptor: sift, hardnet, sosnet, tfeat, hynet, hardtfeat")
@@ -134,8 +139,7 @@ def config_cmd(cfg: Config) -> None:
               help="keypoint detector (default: the preset's match detector)")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write (.h5)")
 @click.option("--skip-bad-images", is_flag=True)
-@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32", show_default=True,
-              help="NinjaNet arithmetic with --run (BatchNorms folded; bf16: matrix products in bfloat16)")
+@PRECISION_OPTION
 @config_options()
 def extract(images, base, run_dir, weights, detector, out, skip_bad_images, precision, cfg: Config) -> None:
     """Detect and describe every image of a folder into one HDF5 feature file (hloc layout)."""
@@ -164,8 +168,7 @@ def extract(images, base, run_dir, weights, detector, out, skip_bad_images, prec
 @click.option("--features", required=True, type=click.Path(dir_okay=False), help="feature file of the run's base")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="the base's weight file, if moved")
-@click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32", show_default=True,
-              help="NinjaNet arithmetic (BatchNorms folded; bf16: matrix products in bfloat16)")
+@PRECISION_OPTION
 def convert(run_dir, features, out, weights, precision) -> None:
     """Convert a feature file of base descriptors into NinjaDesc (keypoints unchanged; streamed in
     chunks, written atomically)."""

@@ -119,7 +119,7 @@ def match_throughput(sizes: list[int], repeats: int) -> list[dict[str, Any]]:
         for name, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
             x, y = a.to(dt), b.to(dt)
 
-            def mnn():
+            def mnn():  # mutual_nn's own arithmetic, without its cast to fp32 (so bf16 is what runs)
                 s = x @ y.t()
                 n12, n21 = s.argmax(1), s.argmax(0)
                 i = torch.arange(n)

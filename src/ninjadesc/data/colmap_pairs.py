@@ -35,11 +35,18 @@ def _find_up(model: Path, name: str) -> Path | None:
     return None
 
 
+def points_file(model: str | Path) -> Path:
+    """A COLMAP model folder's ``points3D.bin`` (or ``.txt``); refuses other folders."""
+    for name in ("points3D.bin", "points3D.txt"):
+        if (Path(model) / name).is_file():
+            return Path(model) / name
+    raise NinjaError(f"{model} is not a COLMAP model folder (no points3D.bin / points3D.txt)")
+
+
 def model_files(model: str | Path) -> tuple[Path, Path]:
     """``(database, image root)`` of a COLMAP model folder (see the module docstring)."""
     model = Path(model)
-    if not (model / "points3D.bin").is_file() and not (model / "points3D.txt").is_file():
-        raise NinjaError(f"{model} is not a COLMAP model folder (no points3D.bin / points3D.txt)")
+    points_file(model)
     db = _find_up(model, "database.db")
     if db is None:
         raise NinjaError(f"no database.db beside the COLMAP model {model} (looked in it and two folders up); "

@@ -26,8 +26,10 @@ from ninjadesc.evaluation.spec import Descriptor, features_for_image
 from ninjadesc.utils import progress
 
 
-def mutual_nn(d1: torch.Tensor, d2: torch.Tensor) -> torch.Tensor:
-    """Mutual nearest neighbours of unit descriptors ``(N, D)``, ``(M, D)``: ``(K, 2)`` index pairs."""
+def mutual_nn(d1: torch.Tensor, d2: torch.Tensor, ratio: float = 0.0) -> torch.Tensor:
+    """Mutual nearest neighbours of unit descriptors ``(N, D)``, ``(M, D)``: ``(K, 2)`` index pairs.
+    With ``ratio > 0``, also Lowe's ratio test both ways: a match is kept only when its distance is
+    below ``ratio`` times the second-nearest one, in each image (skipped where there is no second)."""
     if d1.shape[0] == 0 or d2.shape[0] == 0:
         return torch.zeros(0, 2, dtype=torch.long)
     sim = d1.float() @ d2.float().t()
@@ -35,6 +37,14 @@ def mutual_nn(d1: torch.Tensor, d2: torch.Tensor) -> torch.Tensor:
     nn21 = sim.argmax(dim=0)
     i = torch.arange(d1.shape[0])
     keep = nn21[nn12] == i
+    if ratio > 0:
+        dist = torch.sqrt(torch.clamp(2 - 2 * sim, min=0))  # unit vectors: |a − b|² = 2 − 2 a·b
+        if dist.shape[1] > 1:
+            two = dist.topk(2, dim=1, largest=False).values
+            keep &= two[:, 0] < ratio * two[:, 1]
+        if dist.shape[0] > 1:
+            two = dist.t().topk(2, dim=1, largest=False).values
+            keep &= (two[:, 0] < ratio * two[:, 1])[nn12]
     return torch.stack([i[keep], nn12[keep]], dim=1)
 
 

@@ -26,13 +26,18 @@ def _ci(v: list[float] | None, fmt: str = "{:.3f}") -> str:
     return "–" if not v else "[" + ", ".join(fmt.format(x) for x in v) + "]"
 
 
+def _lam_keys(rows: dict[str, Any]) -> list[str]:
+    """A base's λ rows (``lam_<λ>``), by λ."""
+    return sorted((k for k in rows if k.startswith("lam_")), key=lambda k: rows[k]["lambda"])
+
+
 def privacy_table(results: dict[str, Any]) -> list[list[str]]:
     head = ["base", "descriptor", "seeds", "MAE ↓", "SSIM ↓", "SSIM 95 % CI", "PSNR ↓",
             "share of the raw→floor SSIM gap closed [95 % CI]"]
     rows = [head]
     for base, b in results["bases"].items():
         r = b["rows"]
-        order = ["raw"] + sorted((k for k in r if k.startswith("lam_")), key=lambda k: r[k]["lambda"]) + [
+        order = ["raw", *_lam_keys(r)] + [
             "kponly", "mean-image"]
         for k in order:
             x = r[k]
@@ -52,7 +57,7 @@ def utility_table(results: dict[str, Any]) -> list[list[str]]:
     rows = [head]
     for base, b in results["bases"].items():
         r = b["rows"]
-        for k in ["raw"] + sorted((k for k in r if k.startswith("lam_")), key=lambda k: r[k]["lambda"]):
+        for k in ["raw", *_lam_keys(r)]:
             x = r[k]
             label = f"raw {base}" if k == "raw" else f"NinjaDesc λ={x['lambda']}"
             pct = "{:.1f}"
@@ -74,7 +79,7 @@ def worst_case_table(results: dict[str, Any]) -> list[list[str]] | None:
     rows = [["base", "descriptor", *(f"{n} SSIM" for n in names), "worst case"]]
     for base, b in results["bases"].items():
         r = b["rows"]
-        for k in ["raw"] + sorted((k for k in r if k.startswith("lam_")), key=lambda k: r[k]["lambda"]):
+        for k in ["raw", *_lam_keys(r)]:
             x = r[k]
             label = f"raw {base}" if k == "raw" else f"NinjaDesc λ={x['lambda']}"
             att = x.get("attacks") or {}

@@ -13,18 +13,29 @@ import numpy as np
 import torch
 
 from ninjadesc.config import Config
-from ninjadesc.data.images import list_images, read_image
+from ninjadesc.data.images import IMAGE_EXTENSIONS, list_images, read_image
 from ninjadesc.evaluation.mma import to_native
 from ninjadesc.evaluation.spec import Descriptor, features_for_image
 from ninjadesc.features.featurefile import ImageFeatures, write_features
 from ninjadesc.utils import NinjaError, progress
 
 
-def scene_images(folder: str | Path) -> tuple[Path, list[str]]:
-    """A scene's image folder (``DIR/images`` where it exists, else ``DIR``) and its image names
-    (relative paths, sorted). Refuses scenes with fewer than two images."""
+def scene_root(folder: str | Path) -> Path:
+    """A scene's image folder: ``DIR/images`` where it exists, else ``DIR``."""
     folder = Path(folder)
-    root = folder / "images" if (folder / "images").is_dir() else folder
+    return folder / "images" if (folder / "images").is_dir() else folder
+
+
+def has_scene_images(folder: str | Path) -> bool:
+    """Does the scene's image folder hold image files (directly)?"""
+    root = scene_root(folder)
+    return any(p.suffix.lower() in IMAGE_EXTENSIONS for p in root.iterdir() if p.is_file())
+
+
+def scene_images(folder: str | Path) -> tuple[Path, list[str]]:
+    """A scene's image folder (:func:`scene_root`) and its image names (relative paths, sorted).
+    Refuses scenes with fewer than two images."""
+    root = scene_root(folder)
     names = [p.relative_to(root).as_posix() for p in list_images(root)]
     if len(names) < 2:
         raise NinjaError(f"{root} holds {len(names)} image(s); SfM needs at least 2")

@@ -8,30 +8,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ninjadesc.evaluation.mma import mutual_nn
 from ninjadesc.utils import NinjaError
 
 
 def match_descriptors(d1: torch.Tensor | np.ndarray, d2: torch.Tensor | np.ndarray, ratio: float = 0.0) -> np.ndarray:
-    """Mutual nearest neighbours of unit descriptors ``(N, D)``, ``(M, D)`` in Euclidean distance,
-    keeping (with ``ratio > 0``) only matches whose nearest distance is below ``ratio`` times the
-    second nearest, both ways. Returns ``(K, 2)`` int64 index pairs."""
-    a = torch.as_tensor(d1, dtype=torch.float32)
-    b = torch.as_tensor(d2, dtype=torch.float32)
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((0, 2), np.int64)
-    sim = a @ b.t()
-    nn12, nn21 = sim.argmax(1), sim.argmax(0)
-    i = torch.arange(len(a))
-    keep = nn21[nn12] == i
-    if ratio > 0:
-        dist = torch.sqrt(torch.clamp(2 - 2 * sim, min=0))  # unit vectors: |a − b|² = 2 − 2 a·b
-        if dist.shape[1] > 1:
-            two = dist.topk(2, dim=1, largest=False).values
-            keep &= two[:, 0] < ratio * two[:, 1]
-        if dist.shape[0] > 1:
-            two = dist.t().topk(2, dim=1, largest=False).values
-            keep &= (two[:, 0] < ratio * two[:, 1])[nn12]
-    return torch.stack([i[keep], nn12[keep]], 1).numpy()
+    """:func:`~ninjadesc.evaluation.mma.mutual_nn` (with its optional ratio test) of unit
+    descriptors ``(N, D)``, ``(M, D)`` given as arrays: ``(K, 2)`` int64 index pairs."""
+    return mutual_nn(torch.as_tensor(d1), torch.as_tensor(d2), ratio).numpy()
 
 
 def exhaustive_pairs(names: list[str]) -> list[tuple[str, str]]:

@@ -81,14 +81,13 @@ def _cached(key: dict, cache_dir: Path | None, build) -> dict[str, torch.Tensor]
 
 def _model_stamp(model: str | Path) -> list:
     """A COLMAP model's identity for the cache: its path and its points file's size and time."""
-    for name in ("points3D.bin", "points3D.txt"):
-        if (Path(model) / name).is_file():
-            st = (Path(model) / name).stat()
-            return [str(Path(model).resolve()), st.st_size, st.st_mtime_ns]
-    raise NinjaError(f"{model} is not a COLMAP model folder (no points3D.bin / points3D.txt)")
+    from ninjadesc.data.colmap_pairs import points_file
+
+    st = points_file(model).stat()
+    return [str(Path(model).resolve()), st.st_size, st.st_mtime_ns]
 
 
-def _sources(cfg: Config) -> list[tuple[str, str]]:
+def pair_sources(cfg: Config) -> list[tuple[str, str]]:
     """``pairs.source`` as ``[(kind, arg), …]``: one source, or several joined by ``+`` (mixed in
     equal shares)."""
     out = []
@@ -104,7 +103,7 @@ def _sources(cfg: Config) -> list[tuple[str, str]]:
 def utility_pairs(cfg: Config, base: BaseDescriptor, train_images: ImageSet | None, val_images: ImageSet | None,
                   cache_dir: Path | None = None, skip_bad: bool = False) -> tuple[PairDescriptors, LabelledDescriptors]:
     """Training pairs and labelled validation pairs (base descriptors) from ``cfg.pairs.source``."""
-    sources = _sources(cfg)
+    sources = pair_sources(cfg)
     pc = cfg.pairs
     seed = cfg.runtime.seed
 

@@ -35,7 +35,7 @@ from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config,
 from ninjadesc.losses import ReconstructionLoss, sos_loss
 from ninjadesc.models.inversion import build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
-from ninjadesc.training.data import LabelledDescriptors, PairDescriptors
+from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, pair_sources
 from ninjadesc.utils import NinjaError, amp_dtype, autocast, progress, stable_int
 
 log = logging.getLogger("ninjadesc")
@@ -68,7 +68,7 @@ def pair_batches(pairs: PairDescriptors, batch: int, cfg: Config, epoch: int, d:
     """The patch-pair batches of an epoch: random (``pairs.group_size=0``) or made of chunks cut
     from one photo each. Stage 1 and stage 3 draw from the same stream, so λ = 0 replays stage 1."""
     gs = cfg.pairs.group_size
-    if gs and any(part.strip().startswith("phototour") for part in cfg.pairs.source.split("+")):
+    if gs and any(kind == "phototour" for kind, _ in pair_sources(cfg)):
         # a PhotoTour group is one 3D point: a chunk of it would hold only matching patches
         raise NinjaError("pairs.group_size needs pairs cut from photos (pairs.source=generated); "
                          "set pairs.group_size=0 for PhotoTour")
