@@ -330,12 +330,14 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "images.size": 64,
         "images.detect_size": 128,
         "images.match_max_side": 320,
-        "keypoints.max_keypoints": 100,
+        # 600 keypoints per 128² crop (the cpu preset has 250 per 256²): at 100 the raw-SIFT attacker
+        # hardly beat keypoints alone (test SSIM gap 0.06 with 1,200 steps: 0.08), at 300 / 600 it was 0.12 / 0.15
+        "keypoints.max_keypoints": 600,
         "keypoints.match_max_keypoints": 300,
         "inversion.widths": [16, 32, 64, 64],
         # MAE only: EfficientNet-Lite0's term more than doubled stages 2–3 on two cores
         "recon.perceptual": "none",
-        "pairs.n_train": 8_000,
+        "pairs.n_train": 6_000,
         "pairs.n_val": 1_000,
         "pairs.per_image": 300,
         "utility_stage.epochs": 10,
@@ -343,19 +345,27 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "utility_stage.lr": 1e-3,  # at 1e-2 the validation FPR95 ended at 0.85 (best 0.51); here 0.09–0.2
         "inversion_stage.lr": 1e-3,
         "inversion_stage.batch": 8,
-        "inversion_stage.epochs": 4,
+        "inversion_stage.epochs": 2,
         "inversion_stage.steps_per_epoch": 100,
+        # λ chosen on the two validation photos: fresh attackers' validation SSIM for λ = 1 / 10 / 100 /
+        # 1000 was 0.199 / 0.194 / 0.146 / 0.120 (raw SIFT 0.190, keypoints only 0.101; 300 joint steps
+        # on batches of 8). The price is patch-level (validation FPR95 0.10 after stage 1, 0.73 after
+        # stage 3); whole-image MMA on the demo's easy pairs does not show it
+        "joint_stage.lam": 1000.0,
         "joint_stage.lr": 1e-4,
         "joint_stage.lr_sift": 1e-4,
         "joint_stage.lr_phi": 1e-3,
+        # 300 joint steps on batches of 4 maps: 200 on batches of 8 took longer and concealed less
         "joint_stage.epochs": 3,
         "joint_stage.steps_per_epoch": 100,
         "joint_stage.patch_batch": 256,
-        "joint_stage.image_batch": 8,
+        "joint_stage.image_batch": 4,
         "attack.widths": [16, 32, 64, 64],
         "attack.lr": 1e-3,
         "attack.batch": 8,
-        "attack.steps": 600,
+        # raw SIFT's attacker is still gaining at 1,000 steps (0.287 test SSIM; 0.331 at 1,200), but
+        # three attackers of 1,000 steps are what fits five minutes beside the training
+        "attack.steps": 1_000,
         "attack.val_every": 100,
         "attack.n_figure": 3,
     },

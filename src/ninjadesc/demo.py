@@ -29,6 +29,7 @@ from ninjadesc.engine import DistInfo
 from ninjadesc.evaluation.attack import run_attack
 from ninjadesc.evaluation.mma import evaluate_mma, match_errors, mutual_nn, to_native
 from ninjadesc.evaluation.spec import Descriptor, features_for_image, resolve
+from ninjadesc.evaluation.stats import mean_ci, paired_privacy
 from ninjadesc.report.attacks import comparison_grid
 from ninjadesc.report.figures import match_figure
 from ninjadesc.training.train import main as train_main
@@ -65,12 +66,18 @@ def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None
     mma = {key: evaluate_mma(specs[key], seqs, cfg) for key in ("raw", "ninjadesc")}
     _matches(out / "matches.png", seqs[0], {f"raw {cfg.base}": specs["raw"], "NinjaDesc": specs["ninjadesc"]}, cfg)
     raw, nd, kp = (attacks[k]["ssim"] for k in ("raw", "ninjadesc", "kponly"))
+    per = {k: attacks[k]["per_image"]["ssim"] for k in attacks}
+    leak = [r - f for r, f in zip(per["raw"], per["kponly"])]
     metrics = {
         "preset": cfg.preset, "base": cfg.base, "lambda": cfg.joint_stage.lam,
         "train": {k: train[k] for k in ("final_val_fpr95", "wall_s", "perceptual", "perceptual_source")},
         **{f"attack_{k}": {m: a[m] for m in ("ssim", "psnr", "mae", "n_images", "steps")} for k, a in attacks.items()},
         "gap_raw_minus_kponly": raw - kp,
         "gap_closed": (raw - nd) / (raw - kp) if raw > kp else None,
+        # paired bootstrap 95 % intervals over the held-out photos (one attacker seed each)
+        "ci": {"gap_raw_minus_kponly": mean_ci(leak, cfg.runtime.seed),
+               "gap_closed": paired_privacy(per["raw"], per["ninjadesc"], [per["kponly"]],
+                                            cfg.runtime.seed)["gap_closed"]["ci"]},
         "utility": {"mma@3_raw": mma["raw"]["mma"]["3"], "mma@3_ninjadesc": mma["ninjadesc"]["mma"]["3"],
                     "n_pairs": mma["raw"]["n_pairs"], "mean_matches_raw": mma["raw"]["mean_matches"],
                     "mean_matches_ninjadesc": mma["ninjadesc"]["mean_matches"],
@@ -123,13 +130,21 @@ def summary_table(m: dict[str, Any]) -> str:
             ("keypoints only", f"{m['attack_kponly']['ssim']:.3f}", "–")]
     w = [max(len(r[i]) for r in rows) for i in range(3)]
     lines = ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)) for r in rows]
-    gap = m["gap_closed"]
-    if gap is None or m["gap_raw_minus_kponly"] < MIN_GAP:
+    gap, leak, ci = m["gap_closed"], m["gap_raw_minus_kponly"], m.get("ci", {})
+
+    def interval(key: str, scale: float, fmt: str) -> str:
+        v = ci.get(key)
+        return f" [{scale * v[0]:{fmt}}, {scale * v[1]:{fmt}}]" if v else ""
+
+    if gap is None or leak < MIN_GAP:
         lines.append(f"raw {m['base']} leaks hardly more than keypoints alone here (SSIM gap "
-                     f"{m['gap_raw_minus_kponly']:+.3f}): the attackers are too weak to tell")
+                     f"{leak:+.3f}): the attackers are too weak to tell")
     else:
-        lines.append(f"NinjaDesc closes {100 * gap:.0f} % of the raw → keypoints-only SSIM gap "
-                     f"({m['gap_raw_minus_kponly']:.3f})")
+        lines.append(f"raw {m['base']} leaks {leak:.3f} SSIM{interval('gap_raw_minus_kponly', 1, '.3f')} more "
+                     f"than keypoints alone; NinjaDesc closes {100 * gap:.0f} %"
+                     f"{interval('gap_closed', 100, '.0f')} of that gap")
+        lines.append(f"(95 % intervals over the {m['attack_raw']['n_images']} photos, one attacker seed each"
+                     + ("" if ci.get("gap_closed") else "; the share has none where the leak's reaches zero") + ")")
     return "\n".join(lines)
 
 

@@ -15,6 +15,7 @@ floor the gap is undefined (``None``).
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, Sequence
 
 import numpy as np
@@ -36,8 +37,10 @@ def _ci(samples: tuple[np.ndarray, ...], statistic, seed: int) -> tuple[float, f
     if len(samples[0]) < 2 or all(np.ptp(s) == 0 for s in samples):  # nothing to resample
         v = float(statistic(*samples))
         return v, v
-    res = stats.bootstrap(samples, statistic, paired=True, vectorized=True, n_resamples=N_RESAMPLES,
-                          confidence_level=LEVEL, method="percentile", rng=np.random.default_rng(seed))
+    with warnings.catch_warnings():  # resamples where the gap is undefined give NaN: handled by the callers
+        warnings.simplefilter("ignore", stats.DegenerateDataWarning)
+        res = stats.bootstrap(samples, statistic, paired=True, vectorized=True, n_resamples=N_RESAMPLES,
+                              confidence_level=LEVEL, method="percentile", rng=np.random.default_rng(seed))
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 
