@@ -65,19 +65,18 @@ def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None
     seqs = read_sequences(pairs_dir)
     mma = {key: evaluate_mma(specs[key], seqs, cfg) for key in ("raw", "ninjadesc")}
     _matches(out / "matches.png", seqs[0], {f"raw {cfg.base}": specs["raw"], "NinjaDesc": specs["ninjadesc"]}, cfg)
-    raw, nd, kp = (attacks[k]["ssim"] for k in ("raw", "ninjadesc", "kponly"))
+    raw, kp = attacks["raw"]["ssim"], attacks["kponly"]["ssim"]
     per = {k: attacks[k]["per_image"]["ssim"] for k in attacks}
+    # paired bootstrap over the held-out photos (one attacker seed each); the floor is keypoints only
+    privacy = paired_privacy(per["raw"], per["ninjadesc"], [per["kponly"]], cfg.runtime.seed)
     leak = [r - f for r, f in zip(per["raw"], per["kponly"])]
     metrics = {
         "preset": cfg.preset, "base": cfg.base, "lambda": cfg.joint_stage.lam,
         "train": {k: train[k] for k in ("final_val_fpr95", "wall_s", "perceptual", "perceptual_source")},
         **{f"attack_{k}": {m: a[m] for m in ("ssim", "psnr", "mae", "n_images", "steps")} for k, a in attacks.items()},
         "gap_raw_minus_kponly": raw - kp,
-        "gap_closed": (raw - nd) / (raw - kp) if raw > kp else None,
-        # paired bootstrap 95 % intervals over the held-out photos (one attacker seed each)
-        "ci": {"gap_raw_minus_kponly": mean_ci(leak, cfg.runtime.seed),
-               "gap_closed": paired_privacy(per["raw"], per["ninjadesc"], [per["kponly"]],
-                                            cfg.runtime.seed)["gap_closed"]["ci"]},
+        "gap_closed": privacy["gap_closed"]["mean"],
+        "ci": {"gap_raw_minus_kponly": mean_ci(leak, cfg.runtime.seed), "gap_closed": privacy["gap_closed"]["ci"]},
         "utility": {"mma@3_raw": mma["raw"]["mma"]["3"], "mma@3_ninjadesc": mma["ninjadesc"]["mma"]["3"],
                     "n_pairs": mma["raw"]["n_pairs"], "mean_matches_raw": mma["raw"]["mean_matches"],
                     "mean_matches_ninjadesc": mma["ninjadesc"]["mean_matches"],
