@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from ninjadesc.evaluation.stats import paired_privacy, seed_mean
+from ninjadesc.evaluation.stats import mean_ci, paired_privacy, seed_mean
 
 
 def _numpy_bootstrap(raw, desc, floors, n=4000, seed=1):
@@ -43,3 +43,14 @@ def test_identical_descriptors_give_a_zero_width_difference_and_seed_means_avera
     assert seed_mean([[0.2, 0.4], [0.4, 0.6]]).tolist() == pytest.approx([0.3, 0.5])
     with pytest.raises(ValueError):
         paired_privacy(raw, raw[:3], [raw])
+
+
+def test_one_image_has_a_value_but_no_interval_and_floors_are_required():
+    out = paired_privacy([0.5], [0.4], [[0.3]])
+    assert out["diff"] == {"mean": pytest.approx(-0.1), "ci": None}
+    assert out["gap_closed"] == {"mean": pytest.approx(0.5), "ci": None}
+    assert mean_ci([0.7]) is None
+    # identical values: the interval is the point, not missing
+    assert mean_ci([0.2, 0.2, 0.2]) == pytest.approx([0.2, 0.2])
+    with pytest.raises(ValueError, match="floor"):
+        paired_privacy([0.5, 0.6], [0.4, 0.5], [])

@@ -10,7 +10,7 @@ under test against the raw base and the descriptor-free floor:
 Per-image values of several attacker seeds are averaged first (the seeds' mean attacker), so the
 interval is over images; the spread between seeds is reported beside it, not folded in.
 Percentile intervals from ``scipy.stats.bootstrap`` with a seeded RNG. Where raw is not above the
-floor the gap is undefined (``None``).
+floor the gap is undefined (``None``); one image gives a value but no interval (``None``).
 """
 
 from __future__ import annotations
@@ -34,7 +34,10 @@ def seed_mean(per_seed: Sequence[Sequence[float]]) -> np.ndarray:
 
 
 def _ci(samples: tuple[np.ndarray, ...], statistic, seed: int) -> tuple[float, float]:
-    if len(samples[0]) < 2 or all(np.ptp(s) == 0 for s in samples):  # nothing to resample
+    """(low, high); NaN for one image, whose spread cannot be estimated."""
+    if len(samples[0]) < 2:
+        return np.nan, np.nan
+    if all(np.ptp(s) == 0 for s in samples):  # every resample is the same: the interval is the point
         v = float(statistic(*samples))
         return v, v
     with warnings.catch_warnings():  # resamples where the gap is undefined give NaN: handled by the callers
@@ -53,6 +56,8 @@ def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence
     """
     r, x = np.asarray(raw, np.float64), np.asarray(desc, np.float64)
     fl = [np.asarray(f, np.float64) for f in floors]
+    if not fl:
+        raise ValueError("paired_privacy needs at least one floor (keypoints-only or mean-image per-image SSIMs)")
     if not (r.shape == x.shape and all(f.shape == r.shape for f in fl)) or r.ndim != 1:
         raise ValueError("raw, descriptor and floor SSIMs must be per-image lists of the same images")
 
@@ -77,8 +82,8 @@ def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence
     return out
 
 
-def mean_ci(values: Sequence[float], seed: int = 0) -> list[float]:
-    """95 % percentile-bootstrap interval of the mean of per-image values."""
+def mean_ci(values: Sequence[float], seed: int = 0) -> list[float] | None:
+    """95 % percentile-bootstrap interval of the mean of per-image values (None for one image)."""
     v = np.asarray(values, np.float64)
     if v.ndim != 1 or v.size == 0:
         raise ValueError("expected a non-empty list of per-image values")
@@ -86,4 +91,5 @@ def mean_ci(values: Sequence[float], seed: int = 0) -> list[float]:
     def mean(x, axis=-1):
         return np.mean(x, axis=axis)
 
-    return list(_ci((v,), mean, seed))
+    lo, hi = _ci((v,), mean, seed)
+    return [lo, hi] if np.isfinite([lo, hi]).all() else None

@@ -26,6 +26,12 @@ def _ci(v: list[float] | None, fmt: str = "{:.3f}") -> str:
     return "–" if not v else "[" + ", ".join(fmt.format(x) for x in v) + "]"
 
 
+def _yerr(rows: list[dict[str, Any]]) -> list[list[float]]:
+    """matplotlib's (below, above) error bars from each row's ``ssim_ci`` (none without an interval)."""
+    cis = [x.get("ssim_ci") or [x["ssim"], x["ssim"]] for x in rows]
+    return [[x["ssim"] - c[0] for x, c in zip(rows, cis)], [c[1] - x["ssim"] for x, c in zip(rows, cis)]]
+
+
 def _lam_keys(rows: dict[str, Any]) -> list[str]:
     """A base's λ rows (``lam_<λ>``), by λ."""
     return sorted((k for k in rows if k.startswith("lam_")), key=lambda k: rows[k]["lambda"])
@@ -145,7 +151,7 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
                                         for lam, x in lams if x.get("mma@3_change_pct") is not None]
         xs = [p[2] for p in pts]
         ys = [p[1]["ssim"] for p in pts]
-        err = [[y - p[1]["ssim_ci"][0] for p, y in zip(pts, ys)], [p[1]["ssim_ci"][1] - y for p, y in zip(pts, ys)]]
+        err = _yerr([p[1] for p in pts])
         ax.errorbar(xs, ys, yerr=err, fmt="-o", ms=4, color=color, capsize=2, label=base)
         if len(results.get("attacks") or []) > 1:
             wys = [p[1]["worst_case"]["ssim"] for p in pts]
@@ -158,7 +164,7 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
                     xytext=(2, 2), textcoords="offset points")
         lx = [lam for lam, _ in lams]
         ly = [x["ssim"] for _, x in lams]
-        lerr = [[y - x["ssim_ci"][0] for (_, x), y in zip(lams, ly)], [x["ssim_ci"][1] - y for (_, x), y in zip(lams, ly)]]
+        lerr = _yerr([x for _, x in lams])
         bx.errorbar(lx, ly, yerr=lerr, fmt="-o", ms=4, color=color, capsize=2, label=base)
         if len(results.get("attacks") or []) > 1:
             bx.plot(lx, [x["worst_case"]["ssim"] for _, x in lams], "--^", ms=4, color=color, alpha=0.8,
