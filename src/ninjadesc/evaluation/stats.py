@@ -33,18 +33,19 @@ def seed_mean(per_seed: Sequence[Sequence[float]]) -> np.ndarray:
     return a.mean(axis=0)
 
 
-def _ci(samples: tuple[np.ndarray, ...], statistic, seed: int) -> tuple[float, float]:
-    """(low, high); NaN for one image, whose spread cannot be estimated."""
+def _ci(samples: tuple[np.ndarray, ...], statistic, seed: int) -> list[float] | None:
+    """[low, high]; None for one image (its spread cannot be estimated) or where resamples leave it undefined."""
     if len(samples[0]) < 2:
-        return np.nan, np.nan
+        return None
     if all(np.ptp(s) == 0 for s in samples):  # every resample is the same: the interval is the point
         v = float(statistic(*samples))
-        return v, v
+        return [v, v]
     with warnings.catch_warnings():  # resamples where the gap is undefined give NaN: handled by the callers
         warnings.simplefilter("ignore", stats.DegenerateDataWarning)
         res = stats.bootstrap(samples, statistic, paired=True, vectorized=True, n_resamples=N_RESAMPLES,
                               confidence_level=LEVEL, method="percentile", rng=np.random.default_rng(seed))
-    return float(res.confidence_interval.low), float(res.confidence_interval.high)
+    lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return [lo, hi] if np.isfinite([lo, hi]).all() else None
 
 
 def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence[Sequence[float]],
@@ -77,8 +78,7 @@ def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence
         if not np.isfinite(point):
             out[name] = {"mean": None, "ci": None}
             continue
-        lo, hi = _ci(samples, fn, seed)
-        out[name] = {"mean": point, "ci": [lo, hi] if np.isfinite([lo, hi]).all() else None}
+        out[name] = {"mean": point, "ci": _ci(samples, fn, seed)}
     return out
 
 
@@ -91,5 +91,4 @@ def mean_ci(values: Sequence[float], seed: int = 0) -> list[float] | None:
     def mean(x, axis=-1):
         return np.mean(x, axis=axis)
 
-    lo, hi = _ci((v,), mean, seed)
-    return [lo, hi] if np.isfinite([lo, hi]).all() else None
+    return _ci((v,), mean, seed)
