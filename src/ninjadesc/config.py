@@ -304,13 +304,14 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # (λ ≤ 1 hardly moves privacy at this scale: L_recon is ~0.15 against an SOS loss of ~1)
         "ninja.residual": True,
         "joint_stage.lam": 10.0,
-        # a 4,000-step joint stage instead of the paper's 20 epochs, at rates 10× the paper's (Φ's as in
-        # stage 2): on validation it closes 44 % of the raw→floor gap where 1,000 steps close 25 %, at
-        # the same MMA@3; a 10× Θ rate instead lets Θ beat its one adversary without hiding more
+        # an 8,000-step joint stage instead of the paper's 20 epochs, at rates 10× the paper's (Φ's as in
+        # stage 2): on validation it closes 62 % of the raw→floor gap where 1,000 / 4,000 / 6,000 steps
+        # close 25 / 44 / 55 %, at 85–89 % of raw MMA@3 throughout; a 10× Θ rate instead lets Θ beat
+        # its one adversary without hiding more
         "joint_stage.lr": 1e-4,
         "joint_stage.lr_sift": 1e-4,
         "joint_stage.lr_phi": 1e-3,
-        "joint_stage.epochs": 16,
+        "joint_stage.epochs": 32,
         "joint_stage.steps_per_epoch": 250,
         "joint_stage.patch_batch": 512,
         "joint_stage.image_batch": 8,
