@@ -73,15 +73,15 @@ def _recon_now(ninja, phi, batch, size, a, p):
     """L_recon through a fixed Φ of Θ as the Θ-step sees it: training-mode BatchNorm with the
     statistics of the pairs (a, p), no dropout. (Eval mode would measure the running statistics,
     which ten steps leave mostly at their initial values, rather than the step's direction.)"""
-    from ninjadesc.training.stages import _theta_maps
+    from ninjadesc.training.stages import _sparse_maps
 
     n = copy.deepcopy(ninja).train()
     for m in n.modules():
         if isinstance(m, nn.Dropout):
             m.eval()
     with torch.no_grad():
-        maps, _ = _theta_maps(MultiForward(n), batch["desc"], batch["valid"], batch["px"], size, (a, p))
-        return float((phi.eval()(maps) - batch["image"]).abs().mean())
+        enc = MultiForward(n)(a, p, batch["desc"][batch["valid"]])[-1]
+        return float((phi.eval()(_sparse_maps(enc, batch, size)) - batch["image"]).abs().mean())
 
 
 def test_theta_steps_at_large_lambda_raise_the_reconstruction_loss(data):
@@ -342,3 +342,106 @@ def test_generated_pairs_come_from_a_random_subset_of_photos(photo_sets):
         assert len(pairs) == 20 and len(groups) == 2, groups
         used |= groups
     assert len(used) > 2  # not always photos 0 and 1
+
+
+def test_inverse_adversary_steps(data):
+    """With μ > 0 the Θ-step *raises* the learned inverse Ψ's error (Ψ frozen, no gradient into
+    it), and a Ψ-step lowers it with Θ′ detached."""
+    from ninjadesc.models.inverse import InverseMLP, fit_inverse, inverse_error
+    from ninjadesc.training.stages import psi_step
+
+    cfg = data.cfg
+    torch.manual_seed(0)
+    ninja = NinjaNet.from_conf(cfg.ninja)
+    phi = build_inversion("unet", 128, cfg.inversion.widths)
+    batch = data.train[torch.arange(4)]
+    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    x = batch["desc"][batch["valid"]]
+    with torch.no_grad():
+        enc = MultiForward(copy.deepcopy(ninja).train())(a, p, x)[-1]
+    psi = fit_inverse(InverseMLP(128), enc, x, 200, 0)
+    psi.zero_grad(set_to_none=True)
+
+    def err(n):
+        """Ψ's error on Θ as the Θ-step sees it (training-mode BatchNorm with the pairs' statistics,
+        no dropout), as in :func:`_recon_now`."""
+        n = copy.deepcopy(n).train()
+        for m in n.modules():
+            if isinstance(m, nn.Dropout):
+                m.eval()
+        with torch.no_grad():
+            return float(inverse_error(psi(MultiForward(n)(a, p, x)[-1]), x))
+
+    before, p0 = err(ninja), _params(psi)
+    after = {}
+    for mu in (30.0, -30.0):  # a negative weight (refused by stage_joint) flips the term's sign
+        n = copy.deepcopy(ninja)
+        opt = torch.optim.Adam(n.parameters(), lr=1e-3)
+        for _ in range(10):
+            out = theta_step(n, MultiForward(n), phi, opt, 0.0, a, p, batch, ReconstructionLoss(None),
+                             cfg.images.size, psi=psi, mu=mu)
+        assert out["inverse_theta"] > 0 and out["recon_theta"] == 0.0
+        after[mu] = err(n)
+    assert after[30.0] > before and after[30.0] > after[-30.0] + 0.05, (before, after)
+    assert _same(p0, _params(psi)) and all(q.grad is None for q in psi.parameters())
+    t0 = _params(ninja)
+    opt_psi = torch.optim.Adam(psi.parameters(), lr=1e-3)
+    first = psi_step(ninja, psi, opt_psi, batch)
+    for _ in range(20):
+        last = psi_step(ninja, psi, opt_psi, batch)
+    assert last < first and _same(t0, _params(ninja))
+
+
+def test_joint_stage_with_inverse_adversary_logs_checkpoints_and_resumes(data, tmp_path, monkeypatch):
+    """``joint_stage.inverse_weight``: Ψ is fitted once at the stage's start, trained every step,
+    checkpointed with Θ and Φ, logged (train and validation error), and an interrupted stage
+    resumes to the same weights; a negative weight is refused."""
+    import ninjadesc.engine as engine
+    import ninjadesc.training.stages as stages
+    from ninjadesc.utils import NinjaError
+
+    cfg = data.cfg.with_overrides({"joint_stage.epochs": 2, "joint_stage.steps_per_epoch": 2,
+                                   "joint_stage.inverse_weight": 1.0, "attack.inverse_mlp_steps": 20})
+    fits = []
+    real_fit = stages.fit_inverse
+    monkeypatch.setattr(stages, "fit_inverse", lambda *a, **k: fits.append(a[3]) or real_fit(*a, **k))
+
+    def run(folder, resume=False):
+        torch.manual_seed(0)
+        ninja = NinjaNet.from_conf(cfg.ninja)
+        phi = build_inversion("unet", 128, cfg.inversion.widths)
+        r = stage_joint(ninja, phi, 1.0, data.pairs, data.val_pairs, data.train, data.val, cfg, folder,
+                        DistInfo(), resume, recon=data.recon)
+        return r, _params(ninja)
+
+    full, w_full = run(tmp_path / "full")
+    assert fits == [20]
+    h = full["history"]
+    assert all(r["val_inverse"] > 0 and r["train_inverse_psi"] > 0 and r["train_inverse_theta"] > 0 for r in h)
+    from safetensors.torch import load_file
+
+    assert any(k.startswith("model.psi.") for k in load_file(str(tmp_path / "full" / "last.safetensors")))
+
+    real_barrier, calls = engine.barrier, {"n": 0}
+
+    def crash_after_first_epoch(d):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyboardInterrupt
+        real_barrier(d)
+
+    monkeypatch.setattr(engine, "barrier", crash_after_first_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "resumed")
+    monkeypatch.setattr(engine, "barrier", real_barrier)
+    fits.clear()
+    resumed, w_resumed = run(tmp_path / "resumed", resume=True)
+    assert fits == []  # Ψ came back from the checkpoint
+    assert _same(w_full, w_resumed)
+    assert [r["val_inverse"] for r in resumed["history"]] == [r["val_inverse"] for r in h]
+
+    bad = cfg.with_overrides({"joint_stage.inverse_weight": -1.0})
+    with pytest.raises(NinjaError, match="inverse_weight"):
+        stage_joint(NinjaNet.from_conf(cfg.ninja), build_inversion("unet", 128, cfg.inversion.widths), 1.0,
+                    data.pairs, data.val_pairs, data.train, data.val, bad, tmp_path / "bad", DistInfo(),
+                    recon=data.recon)

@@ -144,6 +144,9 @@ class JointStageConf:
     phi_steps: int = 1  # Φ-steps per Θ-step (each on its own image batch)
     phi_reset_every: int = 0  # re-initialise Φ from scratch every this many steps (0: never) ...
     phi_warmup: int = 100  # ... and train the fresh Φ this many Φ-steps before Θ meets it again
+    # μ: Θ also maximises μ · the error of a second, co-trained adversary Ψ, the learned inverse
+    # (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP); 0: no Ψ
+    inverse_weight: float = 0.0
     # which epoch's Θ is kept: ``last`` (consistent with the objective; the paper's FPR95 rule can
     # keep an early, less private epoch) or ``fpr95`` (the paper's rule, for reproductions)
     select: str = "last"

@@ -32,7 +32,6 @@ from typing import Any
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
@@ -42,9 +41,10 @@ from ninjadesc.evaluation.image_metrics import batch_metrics, summarise
 from ninjadesc.evaluation.spec import Descriptor
 from ninjadesc.features.samples import SampleSet
 from ninjadesc.inverter import InversionBudget, predict, to_channels_last, train_inversion
+from ninjadesc.models.inverse import train_inverse_mlp
 from ninjadesc.models.inversion import build_inversion
 from ninjadesc.report.figures import image_grid
-from ninjadesc.utils import NinjaError, amp_dtype, environment, make_generator, progress, read_json, write_json
+from ninjadesc.utils import NinjaError, amp_dtype, environment, make_generator, read_json, write_json
 
 log = logging.getLogger("ninjadesc")
 
@@ -137,33 +137,6 @@ def oracle_pick(nbrs: torch.Tensor, db_base: torch.Tensor, true_base: torch.Tens
         best = (cand - true_base[i:i + chunk, None]).norm(dim=2).argmin(1)
         out.append(cand[torch.arange(cand.shape[0]), best])
     return torch.cat(out) if out else true_base.new_zeros(0, true_base.shape[1])
-
-
-class InverseMLP(nn.Module):
-    """NinjaDesc → base descriptor regressor (the learned-inverse attack), L2-normalised output."""
-
-    def __init__(self, dim: int = 128, hidden: int = 512):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, dim))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.normalize(self.net(x), dim=-1)
-
-
-def train_inverse_mlp(ninja: torch.Tensor, base: torch.Tensor, steps: int, seed: int, batch: int = 1024,
-                      lr: float = 1e-3) -> InverseMLP:
-    torch.manual_seed(seed)
-    mlp = InverseMLP(ninja.shape[1])
-    opt = torch.optim.Adam(mlp.parameters(), lr=lr)
-    g = make_generator(seed, "inverse-mlp")
-    for _ in progress(range(steps), desc="inverse MLP", unit="step"):
-        idx = torch.randint(0, ninja.shape[0], (min(batch, ninja.shape[0]),), generator=g)
-        loss = (mlp(ninja[idx]) - base[idx]).pow(2).sum(1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return mlp.eval()
 
 
 # --------------------------------------------------------------------------- the command

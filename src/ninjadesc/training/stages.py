@@ -9,7 +9,12 @@
         mode, no gradient into its weights);
    (ii) Φ-step: ``L_recon(image batch; Θ′, Φ)`` with Θ′ — the just-updated Θ, in eval mode as it
         will be deployed — detached.
-   Two Adam optimisers. The last epoch is kept (``joint_stage.select=last``; ``fpr95`` is the
+   With ``joint_stage.inverse_weight`` μ > 0 a second adversary joins: Ψ, the learned inverse
+   (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP). The Θ-step then minimises
+   ``L_util − λ · L_recon − μ · L_inv(image batch; Θ, Ψ)`` and (iii) a Ψ-step minimises ``L_inv``
+   on the Φ-step's keypoints with Θ′ detached. Ψ starts as the attack does, fitted to the
+   stage-2 Θ on every training keypoint (``attack.inverse_mlp_steps`` steps).
+   Adam optimisers, one per network. The last epoch is kept (``joint_stage.select=last``; ``fpr95`` is the
    paper's rule, which ignores privacy); every epoch logs both validation curves — FPR95 and the
    co-trained adversary's SSIM, with L_util and L_recon — so the choice can be inspected. With
    λ = 0 the Θ-steps are exactly stage-1 steps (the reconstruction term is skipped, not
@@ -33,6 +38,7 @@ from ninjadesc.features.samples import SampleSet
 from ninjadesc.features.sparse import sparse_map
 from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
 from ninjadesc.losses import ReconstructionLoss, sos_loss
+from ninjadesc.models.inverse import INVERSE_LR, InverseMLP, fit_inverse, inverse_error
 from ninjadesc.models.inversion import build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, pair_sources
@@ -166,47 +172,62 @@ def stage_inversion(ninja: NinjaNet, train: SampleSet, val: SampleSet, cfg: Conf
 
 
 # --------------------------------------------------------------------------- stage 3
-def _theta_maps(theta, desc: torch.Tensor, valid: torch.Tensor, px: torch.Tensor, size: int,
-                extra: tuple[torch.Tensor, ...] = ()) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
-    """Θ on the valid keypoint descriptors of an image batch (one forward with ``extra`` inputs);
-    returns the sparse maps and Θ's outputs for ``extra``."""
-    outs = theta(*extra, desc[valid])
-    full = torch.zeros(desc.shape[0], desc.shape[1], outs[-1].shape[-1], device=desc.device, dtype=outs[-1].dtype)
-    full[valid] = outs[-1]
-    maps, _ = sparse_map(px, full, valid, size)
-    return maps, outs[:-1]
+def _sparse_maps(enc: torch.Tensor, batch: dict[str, torch.Tensor], size: int) -> torch.Tensor:
+    """Sparse maps of an image batch whose valid keypoints carry the descriptors ``enc`` (V, D)."""
+    desc, valid = batch["desc"], batch["valid"]
+    full = torch.zeros(desc.shape[0], desc.shape[1], enc.shape[-1], device=desc.device, dtype=enc.dtype)
+    full[valid] = enc
+    maps, _ = sparse_map(batch["px"], full, valid, size)
+    return maps
 
 
 def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.optim.Optimizer, lam: float,
                a: torch.Tensor, p: torch.Tensor, batch: dict[str, torch.Tensor], recon: ReconstructionLoss,
-               size: int, amp: torch.dtype | None = None) -> dict[str, float]:
-    """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ)`` with Φ frozen.
+               size: int, amp: torch.dtype | None = None, psi: nn.Module | None = None,
+               mu: float = 0.0) -> dict[str, float]:
+    """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ) − μ·L_inv(batch; Θ, Ψ)``
+    with Φ and Ψ frozen.
 
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);
-    Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves its weights' gradients alone.
-    With λ = 0 the reconstruction term is skipped, so the step is exactly a stage-1 step.
+    Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves the adversaries' weights'
+    gradients alone. A term whose weight is 0 is skipped, so with λ = μ = 0 the step is exactly a
+    stage-1 step.
     """
     dev = a.device
     ninja.train()
     phi.eval()
-    out = {"recon_theta": 0.0}
-    if lam != 0:
+    out = {"recon_theta": 0.0, "inverse_theta": 0.0}
+    loss = torch.zeros((), device=dev)
+    if lam != 0 or mu != 0:
         # Θ in full precision, as in stage 1; only Φ and the loss under autocast
-        maps, (za, zp) = _theta_maps(theta, batch["desc"], batch["valid"], batch["px"], size, (a, p))
-        with autocast(dev, amp):
-            r, _ = recon(phi(maps), batch["image"])
-        util = sos_loss(za, zp)
-        loss = util - lam * r
-        out["recon_theta"] = float(r.detach())
+        x = batch["desc"][batch["valid"]]
+        za, zp, enc = theta(a, p, x)
+        if lam != 0:
+            with autocast(dev, amp):
+                r, _ = recon(phi(_sparse_maps(enc, batch, size)), batch["image"])
+            loss = loss - lam * r
+            out["recon_theta"] = float(r.detach())
+        if mu != 0:
+            psi.eval()
+            inv = inverse_error(psi(enc), x)
+            loss = loss - mu * inv
+            out["inverse_theta"] = float(inv.detach())
     else:
         za, zp = theta(a, p)
-        util = sos_loss(za, zp)
-        loss = util
+    util = sos_loss(za, zp)
+    loss = util + loss
     opt.zero_grad(set_to_none=True)
     loss.backward(inputs=list(ninja.parameters()))
     opt.step()
     out["util"] = float(util.detach())
     return out
+
+
+def encode_valid(ninja: NinjaNet, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Θ′ (eval mode, as deployed, no gradient) on the valid keypoints of an image batch: (V, D)."""
+    ninja.eval()
+    with torch.no_grad():
+        return ninja(batch["desc"][batch["valid"]])
 
 
 def phi_step(ninja: NinjaNet, phi: nn.Module, phi_fwd: nn.Module, opt: torch.optim.Optimizer,
@@ -215,15 +236,21 @@ def phi_step(ninja: NinjaNet, phi: nn.Module, phi_fwd: nn.Module, opt: torch.opt
     """(ii) One Φ-step: minimise ``L_recon(batch; Θ′, Φ)`` with Θ′ (eval mode, as deployed) detached.
 
     ``phi_fwd`` is Φ itself, or its DDP wrapper when distributed."""
-    ninja.eval()
+    enc = encode_valid(ninja, batch)
     phi.train()
-    desc, valid = batch["desc"], batch["valid"]
-    with torch.no_grad():
-        enc = torch.zeros_like(desc)
-        enc[valid] = ninja(desc[valid])
-    with autocast(desc.device, amp):
-        maps, _ = sparse_map(batch["px"], enc, valid, size)
-        r, _ = recon(phi_fwd(maps), batch["image"])
+    with autocast(enc.device, amp):
+        r, _ = recon(phi_fwd(_sparse_maps(enc, batch, size)), batch["image"])
+    opt.zero_grad(set_to_none=True)
+    r.backward()
+    opt.step()
+    return float(r.detach())
+
+
+def psi_step(ninja: NinjaNet, psi: nn.Module, opt: torch.optim.Optimizer, batch: dict[str, torch.Tensor]) -> float:
+    """(iii) One Ψ-step: minimise ``L_inv(batch; Θ′, Ψ)`` with Θ′ (eval mode) detached."""
+    enc = encode_valid(ninja, batch)
+    psi.train()
+    r = inverse_error(psi(enc), batch["desc"][batch["valid"]])
     opt.zero_grad(set_to_none=True)
     r.backward()
     opt.step()
@@ -253,7 +280,7 @@ def reset_adversary(phi: nn.Module, opt: torch.optim.Optimizer, cfg: Config, see
 
 # the joint-stage settings a checkpoint must share to be resumed
 JOINT_RESUME_KEYS = ("lr", "lr_sift", "lr_phi", "steps_per_epoch", "patch_batch", "image_batch", "phi_steps",
-                     "phi_reset_every", "phi_warmup", "select")
+                     "phi_reset_every", "phi_warmup", "select", "inverse_weight")
 
 
 def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescriptors, val_pairs: LabelledDescriptors,
@@ -276,9 +303,32 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
 
     if jc.phi_steps < 1:
         raise NinjaError(f"joint_stage.phi_steps must be at least 1, got {jc.phi_steps}")
+    if jc.inverse_weight < 0:
+        raise NinjaError(f"joint_stage.inverse_weight must be 0 (off) or positive, got {jc.inverse_weight}")
+    mu = jc.inverse_weight
+    models, optimizers = {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi}
+    psi = opt_psi = None
+    if mu:
+        with torch.random.fork_rng(devices=[]):  # Ψ's initialisation leaves the other streams alone
+            torch.manual_seed(stable_int(seed, "psi") % (2**63))
+            psi = InverseMLP(cfg.ninja.dim).to(dev)
+        opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR)
+        models["psi"], optimizers["psi"] = psi, opt_psi
+    psi_fwd = wrap_ddp(psi, d) if psi is not None else None
+
+    def fit_psi() -> None:
+        """Ψ's start: the attack's learned inverse of the current Θ, fitted on every training keypoint."""
+        x = train.desc[train.valid]
+        with torch.no_grad():
+            enc = ninja.encode(x)
+        fit_inverse(psi, enc, x, cfg.attack.inverse_mlp_steps, seed, opt_psi)
 
     def train_epoch(epoch: int) -> dict[str, float]:
         tot = {"util": 0.0, "recon_theta": 0.0, "recon_phi": 0.0}
+        if psi is not None:
+            tot.update(inverse_theta=0.0, inverse_psi=0.0)
+            if epoch == 0:  # a fresh stage (a resumed one restores Ψ from its checkpoint)
+                fit_psi()
         k = jc.phi_steps
         pairs_it = pair_batches(pairs, jc.patch_batch, cfg, epoch, d, jc.steps_per_epoch)
         image_batches = epoch_batches(len(train), jc.image_batch, seed, "joint_images", epoch, d,
@@ -289,8 +339,11 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
-                           batches[0], recon, size, amp)
+                           batches[0], recon, size, amp, psi, mu)
             r = sum(phi_step(ninja, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
+            if psi is not None:
+                tot["inverse_theta"] += t["inverse_theta"]
+                tot["inverse_psi"] += psi_step(ninja, psi_fwd, opt_psi, batches[0])
             if jc.phi_reset_every and (step + 1) % jc.phi_reset_every == 0 and step + 1 < jc.epochs * jc.steps_per_epoch:
                 # a fresh Φ, trained on the current Θ before the next Θ-step relies on it
                 reset_adversary(phi, opt_phi, cfg, seed, step)
@@ -311,13 +364,17 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         m = summarise(batch_metrics(pred, val.images))
         r = batched_recon(recon, pred, val.images, cfg.attack.batch, dev, amp)
         u = validate_util(ninja, val_pairs, jc.patch_batch)
-        return {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
+        out = {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
+        if psi is not None:
+            x = val.desc[val.valid]
+            out["inverse"] = float(inverse_error(psi(ninja.encode(x).to(dev)), x.to(dev)))
+            out["objective"] -= mu * out["inverse"]
+        return out
 
     if jc.select not in ("last", "fpr95"):
         raise NinjaError(f"unknown joint_stage.select {jc.select!r}; use last or fpr95")
-    stage = Stage("stage3_joint", {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi},
-                  jc.epochs, train_epoch, validate, higher_is_better=False, seed=seed,
-                  metadata={**(metadata or {}), "lambda": lam, "joint": {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}},
+    stage = Stage("stage3_joint", models, optimizers, jc.epochs, train_epoch, validate, higher_is_better=False,
+                  seed=seed, metadata={**(metadata or {}), "lambda": lam, "joint": {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}},
                   keep="last" if jc.select == "last" else "best")
     result = run_stage(stage, folder, d, resume)
     unwrap(phi).eval()
