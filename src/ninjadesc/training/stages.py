@@ -12,13 +12,13 @@
    With ``joint_stage.inverse_weight`` μ > 0 a second adversary joins: Ψ, the learned inverse
    (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP). The Θ-step then minimises
    ``L_util − λ · L_recon − μ · L_inv(image batch; Θ, Ψ)`` and (iii) a Ψ-step minimises ``L_inv``
-   on the Φ-step's keypoints with Θ′ detached. Ψ starts as the attack does, fitted to the
-   stage-2 Θ on every training keypoint (``attack.inverse_mlp_steps`` steps).
-   Adam optimisers, one per network. The last epoch is kept (``joint_stage.select=last``; ``fpr95`` is the
-   paper's rule, which ignores privacy); every epoch logs both validation curves — FPR95 and the
-   co-trained adversary's SSIM, with L_util and L_recon — so the choice can be inspected. With
-   λ = 0 the Θ-steps are exactly stage-1 steps (the reconstruction term is skipped, not
-   multiplied by zero).
+   on the Φ-step's keypoints with Θ′ detached. Ψ starts as the attack does: fitted to the Θ that
+   stage 3 starts from, on every training keypoint (``attack.inverse_mlp_steps`` steps).
+   Adam optimisers, one per network. The last epoch is kept (``joint_stage.select=last``;
+   ``fpr95`` is the paper's rule, which ignores privacy); every epoch logs both validation curves —
+   FPR95 and the co-trained adversary's SSIM, with L_util and L_recon (and Ψ's error) — so the
+   choice can be inspected. With λ = μ = 0 the Θ-steps are exactly stage-1 steps (the adversarial
+   terms are skipped, not multiplied by zero).
 """
 
 from __future__ import annotations
