@@ -360,21 +360,23 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
 
     def validate(epoch: int) -> dict[str, float]:
         f = validate_fpr95(ninja, val_pairs)
-        pred = predict(phi, encoded_samples(ninja, val), cfg.attack.batch, dev, amp)
+        enc_val = encoded_samples(ninja, val)
+        pred = predict(phi, enc_val, cfg.attack.batch, dev, amp)
         m = summarise(batch_metrics(pred, val.images))
         r = batched_recon(recon, pred, val.images, cfg.attack.batch, dev, amp)
         u = validate_util(ninja, val_pairs, jc.patch_batch)
         out = {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
         if psi is not None:
-            x = val.desc[val.valid]
-            out["inverse"] = float(inverse_error(psi(ninja.encode(x).to(dev)), x.to(dev)))
+            enc = enc_val.desc[enc_val.valid].to(dev)  # Θ′ on val's keypoints, as Φ saw them above
+            out["inverse"] = float(inverse_error(psi(enc), val.desc[val.valid].to(dev)))
             out["objective"] -= mu * out["inverse"]
         return out
 
     if jc.select not in ("last", "fpr95"):
         raise NinjaError(f"unknown joint_stage.select {jc.select!r}; use last or fpr95")
+    joint = {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}
     stage = Stage("stage3_joint", models, optimizers, jc.epochs, train_epoch, validate, higher_is_better=False,
-                  seed=seed, metadata={**(metadata or {}), "lambda": lam, "joint": {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}},
+                  seed=seed, metadata={**(metadata or {}), "lambda": lam, "joint": joint},
                   keep="last" if jc.select == "last" else "best")
     result = run_stage(stage, folder, d, resume)
     unwrap(phi).eval()
