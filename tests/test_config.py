@@ -54,3 +54,27 @@ def test_load_config_from_file_with_overrides(tmp_path):
     (tmp_path / "bad.yaml").write_text("images: {sizee: 3}\n")
     with pytest.raises(ValueError, match="unknown config key"):
         load_config(config_file=tmp_path / "bad.yaml")
+
+
+def test_config_with_the_old_absolute_inverse_weight_loads_as_a_ratio(tmp_path):
+    """A run folder written when Ψ's weight was absolute (``joint_stage.inverse_weight``, Θ:
+    L_util − λ·L_recon − w·L_inv) loads with the same objective, ``inverse_ratio`` = w / λ."""
+    import yaml
+
+    d = get_preset("cpu").to_dict()
+    js = d["joint_stage"]
+    del js["inverse_ratio"]
+    js.update(lam=10.0, inverse_weight=3.0)
+    (tmp_path / "old.yaml").write_text(yaml.safe_dump(d))
+    cfg = Config.load(tmp_path / "old.yaml")
+    assert cfg.joint_stage.inverse_ratio == pytest.approx(0.3)
+    assert cfg.joint_stage.lam * cfg.joint_stage.inverse_ratio == pytest.approx(3.0)
+    js.update(lam=0.0, inverse_weight=0.0)
+    (tmp_path / "off.yaml").write_text(yaml.safe_dump(d))
+    assert Config.load(tmp_path / "off.yaml").joint_stage.inverse_ratio == 0.0
+    js.update(inverse_weight=3.0)
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(d))
+    with pytest.raises(ValueError, match="inverse_ratio"):
+        Config.load(tmp_path / "bad.yaml")
+    with pytest.raises(ValueError, match="unknown config key"):  # the old name is not a settable key
+        get_preset("cpu").with_overrides(["joint_stage.inverse_weight=3"])

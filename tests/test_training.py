@@ -393,7 +393,7 @@ def test_inverse_adversary_steps(data):
 
 
 def test_joint_stage_with_inverse_adversary_logs_checkpoints_and_resumes(data, tmp_path, monkeypatch):
-    """``joint_stage.inverse_weight``: Ψ is fitted once at the stage's start, trained every step,
+    """``joint_stage.inverse_ratio``: Ψ is fitted once at the stage's start, trained every step,
     checkpointed with Θ and Φ, logged (train and validation error), and an interrupted stage
     resumes to the same weights; a negative weight is refused."""
     import ninjadesc.engine as engine
@@ -401,7 +401,7 @@ def test_joint_stage_with_inverse_adversary_logs_checkpoints_and_resumes(data, t
     from ninjadesc.utils import NinjaError
 
     cfg = data.cfg.with_overrides({"joint_stage.epochs": 2, "joint_stage.steps_per_epoch": 2,
-                                   "joint_stage.inverse_weight": 1.0, "attack.inverse_mlp_steps": 20})
+                                   "joint_stage.inverse_ratio": 1.0, "attack.inverse_mlp_steps": 20})
     fits = []
     real_fit = stages.fit_inverse
     monkeypatch.setattr(stages, "fit_inverse", lambda *a, **k: fits.append(a[3]) or real_fit(*a, **k))
@@ -440,8 +440,35 @@ def test_joint_stage_with_inverse_adversary_logs_checkpoints_and_resumes(data, t
     assert _same(w_full, w_resumed)
     assert [r["val_inverse"] for r in resumed["history"]] == [r["val_inverse"] for r in h]
 
-    bad = cfg.with_overrides({"joint_stage.inverse_weight": -1.0})
-    with pytest.raises(NinjaError, match="inverse_weight"):
+    bad = cfg.with_overrides({"joint_stage.inverse_ratio": -1.0})
+    with pytest.raises(NinjaError, match="inverse_ratio"):
         stage_joint(NinjaNet.from_conf(cfg.ninja), build_inversion("unet", 128, cfg.inversion.widths), 1.0,
                     data.pairs, data.val_pairs, data.train, data.val, bad, tmp_path / "bad", DistInfo(),
                     recon=data.recon)
+
+
+def test_inverse_ratio_is_relative_to_lambda(data, tmp_path, monkeypatch):
+    """μ scales with λ: the Θ-step weighs Ψ's error by λ·μ, and λ = 0 trains no Ψ at all (no fit, no Ψ
+    in the checkpoint or the logs), so λ stays the one privacy knob."""
+    import ninjadesc.training.stages as stages
+    from safetensors.torch import load_file
+
+    cfg = data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 2,
+                                   "joint_stage.inverse_ratio": 0.5, "attack.inverse_mlp_steps": 20})
+    weights, fits = [], []
+    real_step, real_fit = stages.theta_step, stages.fit_inverse
+    monkeypatch.setattr(stages, "theta_step", lambda *a, **k: weights.append((a[4], a[-1])) or real_step(*a, **k))
+    monkeypatch.setattr(stages, "fit_inverse", lambda *a, **k: fits.append(a[3]) or real_fit(*a, **k))
+    for lam in (4.0, 0.0):
+        weights.clear(), fits.clear()
+        torch.manual_seed(0)
+        folder = tmp_path / f"lam_{lam:g}"
+        r = stage_joint(NinjaNet.from_conf(cfg.ninja), build_inversion("unet", 128, cfg.inversion.widths), lam,
+                        data.pairs, data.val_pairs, data.train, data.val, cfg, folder, DistInfo(), recon=data.recon)
+        has_psi = any(k.startswith("model.psi.") for k in load_file(str(folder / "last.safetensors")))
+        if lam:
+            assert weights == [(4.0, 2.0)] * 2 and fits == [20] and has_psi
+            assert all(h["val_inverse"] > 0 for h in r["history"])
+        else:
+            assert weights == [(0.0, 0.0)] * 2 and fits == [] and not has_psi
+            assert all("val_inverse" not in h and "train_inverse_psi" not in h for h in r["history"])

@@ -144,9 +144,10 @@ class JointStageConf:
     phi_steps: int = 1  # Φ-steps per Θ-step (each on its own image batch)
     phi_reset_every: int = 0  # re-initialise Φ from scratch every this many steps (0: never) ...
     phi_warmup: int = 100  # ... and train the fresh Φ this many Φ-steps before Θ meets it again
-    # μ: Θ also maximises μ · the error of a second, co-trained adversary Ψ, the learned inverse
-    # (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP); 0: no Ψ
-    inverse_weight: float = 0.0
+    # μ: Θ also maximises λ·μ · the error of a second, co-trained adversary Ψ, the learned inverse
+    # (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP): L_util − λ·(L_recon + μ·L_inv).
+    # Relative to λ, so λ stays the one privacy knob; 0: no Ψ
+    inverse_ratio: float = 0.0
     # which epoch's Θ is kept: ``last`` (consistent with the objective; the paper's FPR95 rule can
     # keep an early, less private epoch) or ``fpr95`` (the paper's rule, for reproductions)
     select: str = "last"
@@ -237,7 +238,7 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Config:
-        return _from_dict(cls, d, "")
+        return _from_dict(cls, _migrate(d), "")
 
     @classmethod
     def load(cls, path: str | Path) -> Config:
@@ -318,6 +319,11 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "joint_stage.steps_per_epoch": 250,
         "joint_stage.patch_batch": 512,
         "joint_stage.image_batch": 8,
+        # a second adversary from the start of stage 3, the learned inverse Ψ, at 0.3 of λ's weight: on
+        # validation the share of the gap closed rises from 62 to 83 % against a fresh attacker, from 45
+        # to 76 % against a 4,000-step one and from 22 to 30 % against the learned inverse, at the same
+        # MMA@3; the price is at the patch level (validation FPR95 0.93 instead of 0.59) and Ψ's steps
+        "joint_stage.inverse_ratio": 0.3,
         "attack.widths": [16, 32, 64, 128, 128],
         "attack.lr": 1e-3,
         # 2,000 steps with a cosine decay: raw SIFT's attacker is within ~0.01 validation SSIM of a
@@ -453,6 +459,22 @@ def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
     if parts[-1] not in node:
         raise ValueError(f"unknown config key {key!r}; known keys here: {', '.join(node)}")
     node[parts[-1]] = copy.deepcopy(value)
+
+
+def _migrate(d: Any) -> Any:
+    """Read a config written before a key was renamed: ``joint_stage.inverse_weight`` was Ψ's weight
+    beside λ (Θ: L_util − λ·L_recon − w·L_inv); ``inverse_ratio`` is relative to λ, so it is w / λ."""
+    js = d.get("joint_stage") if isinstance(d, dict) else None
+    if not isinstance(js, dict) or "inverse_weight" not in js:
+        return d
+    js = dict(js)
+    w = float(js.pop("inverse_weight"))
+    lam = float(js.get("lam", JointStageConf.lam))
+    if w and not lam:
+        raise ValueError(f"joint_stage.inverse_weight={w:g} with lam=0 has no inverse_ratio equivalent (Ψ now "
+                         "needs λ > 0); set joint_stage.inverse_ratio and lam instead")
+    js.setdefault("inverse_ratio", w / lam if w else 0.0)
+    return {**d, "joint_stage": js}
 
 
 def _from_dict(cls: type, d: dict[str, Any], prefix: str) -> Any:

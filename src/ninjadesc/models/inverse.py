@@ -1,7 +1,7 @@
 """The learned inverse Ψ: an MLP that maps NinjaDesc back to its base descriptor.
 
 It is the ``inverse-mlp`` attack (a regressor trained on an attacker's own photos, whose output a
-raw-descriptor attacker inverts) and, with ``joint_stage.inverse_weight > 0``, the second adversary
+raw-descriptor attacker inverts) and, with ``joint_stage.inverse_ratio > 0``, the second adversary
 of stage 3, whose error Θ maximises.
 
 Shapes: descriptors ``(N, dim)`` in, L2-normalised ``(N, dim)`` out.

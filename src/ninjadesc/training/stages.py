@@ -9,15 +9,16 @@
         mode, no gradient into its weights);
    (ii) Φ-step: ``L_recon(image batch; Θ′, Φ)`` with Θ′ — the just-updated Θ, in eval mode as it
         will be deployed — detached.
-   With ``joint_stage.inverse_weight`` μ > 0 a second adversary joins: Ψ, the learned inverse
-   (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP). The Θ-step then minimises
-   ``L_util − λ · L_recon − μ · L_inv(image batch; Θ, Ψ)`` and (iii) a Ψ-step minimises ``L_inv``
-   on the Φ-step's keypoints with Θ′ detached. Ψ starts as the attack does: fitted to the Θ that
+   With ``joint_stage.inverse_ratio`` μ > 0 (and λ > 0) a second adversary joins: Ψ, the learned
+   inverse (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP). The Θ-step then minimises
+   ``L_util − λ · (L_recon + μ · L_inv(image batch; Θ, Ψ))`` — μ is relative to λ, so λ stays the one
+   privacy knob and λ = 0 has no adversary at all — and (iii) a Ψ-step minimises ``L_inv`` on the
+   Φ-step's keypoints with Θ′ detached. Ψ starts as the attack does: fitted to the Θ that
    stage 3 starts from, on every training keypoint (``attack.inverse_mlp_steps`` steps).
    Adam optimisers, one per network. The last epoch is kept (``joint_stage.select=last``;
    ``fpr95`` is the paper's rule, which ignores privacy); every epoch logs both validation curves —
    FPR95 and the co-trained adversary's SSIM, with L_util and L_recon (and Ψ's error) — so the
-   choice can be inspected. With λ = μ = 0 the Θ-steps are exactly stage-1 steps (the adversarial
+   choice can be inspected. With λ = 0 the Θ-steps are exactly stage-1 steps (the adversarial
    terms are skipped, not multiplied by zero).
 """
 
@@ -186,7 +187,8 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
                size: int, amp: torch.dtype | None = None, psi: nn.Module | None = None,
                mu: float = 0.0) -> dict[str, float]:
     """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ) − μ·L_inv(batch; Θ, Ψ)``
-    with Φ and Ψ frozen.
+    with Φ and Ψ frozen. ``lam`` and ``mu`` are the two terms' own weights (:func:`stage_joint`
+    passes μ = λ · ``joint_stage.inverse_ratio``).
 
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);
     Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves the adversaries' weights'
@@ -280,7 +282,7 @@ def reset_adversary(phi: nn.Module, opt: torch.optim.Optimizer, cfg: Config, see
 
 # the joint-stage settings a checkpoint must share to be resumed
 JOINT_RESUME_KEYS = ("lr", "lr_sift", "lr_phi", "steps_per_epoch", "patch_batch", "image_batch", "phi_steps",
-                     "phi_reset_every", "phi_warmup", "select", "inverse_weight")
+                     "phi_reset_every", "phi_warmup", "select", "inverse_ratio")
 
 
 def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescriptors, val_pairs: LabelledDescriptors,
@@ -303,9 +305,9 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
 
     if jc.phi_steps < 1:
         raise NinjaError(f"joint_stage.phi_steps must be at least 1, got {jc.phi_steps}")
-    if jc.inverse_weight < 0:
-        raise NinjaError(f"joint_stage.inverse_weight must be 0 (off) or positive, got {jc.inverse_weight}")
-    mu = jc.inverse_weight
+    if jc.inverse_ratio < 0:
+        raise NinjaError(f"joint_stage.inverse_ratio must be 0 (off) or positive, got {jc.inverse_ratio}")
+    mu = lam * jc.inverse_ratio  # Ψ's term's own weight; none without λ, so λ = 0 trains no Ψ
     models, optimizers = {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi}
     psi = opt_psi = None
     if mu:
