@@ -364,6 +364,9 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # on batches of 8). The price is patch-level (validation FPR95 0.10 after stage 1, 0.73 after
         # stage 3); whole-image MMA on the demo's easy pairs does not show it
         "joint_stage.lam": 1000.0,
+        # the learned-inverse adversary at the cpu preset's 0.3 of λ: on the two validation photos the
+        # fresh attacker's best SSIM fell from 0.147 to 0.115 and stage 3's FPR95 from 0.73 to 0.59
+        "joint_stage.inverse_ratio": 0.3,
         "joint_stage.lr": 1e-4,
         "joint_stage.lr_sift": 1e-4,
         "joint_stage.lr_phi": 1e-3,
@@ -376,7 +379,8 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "attack.lr": 1e-3,
         "attack.batch": 8,
         # raw SIFT's attacker is still gaining at 1,000 steps (0.287 test SSIM; 0.331 at 1,200), but
-        # three attackers of 1,000 steps are what fits five minutes beside the training
+        # three attackers of 1,000 steps are what fits beside the training (~8 min in all on two cores;
+        # Ψ took the training from 127 to 261 s)
         "attack.steps": 1_000,
         "attack.val_every": 100,
         "attack.n_figure": 3,
