@@ -362,7 +362,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # λ chosen on the two validation photos: fresh attackers' validation SSIM for λ = 1 / 10 / 100 /
         # 1000 was 0.199 / 0.194 / 0.146 / 0.120 (raw SIFT 0.190, keypoints only 0.101; 300 joint steps
         # on batches of 8). The price is patch-level (validation FPR95 0.10 after stage 1, 0.73 after
-        # stage 3); whole-image MMA on the demo's easy pairs does not show it
+        # stage 3 without Ψ, 0.59 with it); whole-image MMA on the demo's easy pairs hardly shows it
         "joint_stage.lam": 1000.0,
         # the learned-inverse adversary at the cpu preset's 0.3 of λ: on the two validation photos the
         # fresh attacker's best SSIM fell from 0.147 to 0.115 and stage 3's FPR95 from 0.73 to 0.59

@@ -186,12 +186,14 @@ def extraction_throughput(cfg: Config, images: list[Path], bases: dict[str, str 
 
 
 def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
-    """Attacker steps and joint steps on random maps of the preset's shapes (images/s)."""
+    """Attacker steps and joint steps (Θ-, Φ- and, where the preset has it, Ψ-step) on random maps of the
+    preset's shapes (images/s)."""
     from ninjadesc.losses import ReconstructionLoss
     from ninjadesc.models.inversion import build_inversion
     from ninjadesc.models.ninjanet import NinjaNet
     from ninjadesc.models.perceptual import build_perceptual
-    from ninjadesc.training.stages import MultiForward, phi_step, theta_step
+    from ninjadesc.models.inverse import INVERSE_LR, InverseMLP
+    from ninjadesc.training.stages import MultiForward, phi_step, psi_step, theta_step
 
     dev = torch.device("cpu")
     amp = amp_dtype(cfg.runtime.amp, dev)
@@ -217,15 +219,22 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
             loss.backward()
             opt.step()
 
+    lam = cfg.joint_stage.lam
+    mu = lam * cfg.joint_stage.inverse_ratio  # as stage 3 weighs Ψ; no Ψ without it
+    psi = InverseMLP(128) if mu else None
+    opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
+
     def joint_steps():
         for _ in range(steps):
-            theta_step(ninja, MultiForward(ninja), phi, opt_t, cfg.joint_stage.lam, pa, pp, batch, recon, s, amp)
+            theta_step(ninja, MultiForward(ninja), phi, opt_t, lam, pa, pp, batch, recon, s, amp, psi, mu)
             phi_step(ninja, phi, phi, opt, batch, recon, s, amp)
+            if psi is not None:
+                psi_step(ninja, psi, opt_psi, batch)
 
     att = _rate(timeit(attacker_steps, repeats), steps * b)
     joint = _rate(timeit(joint_steps, repeats), steps * b)
     return {"amp": str(amp).replace("torch.", "") if amp else "fp32", "batch": b, "map_size": s,
-            "attacker_images_per_s": att, "joint_images_per_s": joint}
+            "attacker_images_per_s": att, "joint_images_per_s": joint, "joint_with_inverse_adversary": psi is not None}
 
 
 SECTIONS = ("encode", "match", "extract", "train", "convert")
