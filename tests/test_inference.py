@@ -244,10 +244,12 @@ def test_speed_sections_write_the_results_contract(tmp_path):
 def test_training_throughput_times_the_joint_step_the_preset_trains():
     """The speed benchmark's joint step includes Ψ's step exactly when stage 3 would train Ψ."""
     from ninjadesc.config import get_preset
-    from ninjadesc.speed import training_throughput
+    from ninjadesc.speed import format_report, training_throughput
 
     for ratio, lam, with_psi in ((0.3, 1.0, True), (0.0, 1.0, False), (0.3, 0.0, False)):
         cfg = get_preset("tiny").with_overrides({"joint_stage.inverse_ratio": ratio, "joint_stage.lam": lam})
         r = training_throughput(cfg, 1, steps=1)
         assert r["joint_with_inverse_adversary"] is with_psi
         assert r["attacker_images_per_s"]["per_s"] > 0 and r["joint_images_per_s"]["per_s"] > 0
+        report = format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1}, "training": r})
+        assert ("with Ψ's step" in report) is with_psi

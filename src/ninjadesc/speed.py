@@ -9,7 +9,7 @@
 - ``extract``: feature extraction, images/s per base (whole images at the preset's working size, and the
   training crops);
 - ``train``: attacker training, images/s (forward + backward + Adam on a UNet), and a joint step
-  (Θ-step + Φ-step), images/s.
+  (Θ-step + Φ-step, + Ψ-step where the preset trains Ψ), images/s.
 """
 
 from __future__ import annotations
@@ -302,7 +302,8 @@ def format_report(res: dict[str, Any]) -> str:
         a, j = t["attacker_images_per_s"], t["joint_images_per_s"]
         lines += ["", f"training ({t['amp']}, batch {t['batch']}, {t['map_size']}² maps):",
                   f"  attacker step {a['per_s']:.1f} images/s [{a['per_s_min']:.1f}–{a['per_s_max']:.1f}]",
-                  f"  joint step    {j['per_s']:.1f} images/s [{j['per_s_min']:.1f}–{j['per_s_max']:.1f}]"]
+                  f"  joint step    {j['per_s']:.1f} images/s [{j['per_s_min']:.1f}–{j['per_s_max']:.1f}]"
+                  + (" (with Ψ's step)" if t.get("joint_with_inverse_adversary") else "")]
     if "convert" in res:
         c = res["convert"]
         lines += ["", f"convert, generated file of {c['fp32']['descriptors']} descriptors in {c['fp32']['images']} "
