@@ -189,10 +189,10 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
     """Attacker steps and joint steps (Θ-, Φ- and, where the preset has it, Ψ-step) on random maps of the
     preset's shapes (images/s)."""
     from ninjadesc.losses import ReconstructionLoss
+    from ninjadesc.models.inverse import INVERSE_LR, InverseMLP
     from ninjadesc.models.inversion import build_inversion
     from ninjadesc.models.ninjanet import NinjaNet
     from ninjadesc.models.perceptual import build_perceptual
-    from ninjadesc.models.inverse import INVERSE_LR, InverseMLP
     from ninjadesc.training.stages import MultiForward, phi_step, psi_step, theta_step
 
     dev = torch.device("cpu")
