@@ -193,7 +193,7 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
     from ninjadesc.models.inversion import build_inversion
     from ninjadesc.models.ninjanet import NinjaNet
     from ninjadesc.models.perceptual import build_perceptual
-    from ninjadesc.training.stages import MultiForward, phi_step, psi_step, theta_step
+    from ninjadesc.training.stages import MultiForward, inverse_weight, phi_step, psi_step, theta_step
 
     dev = torch.device("cpu")
     amp = amp_dtype(cfg.runtime.amp, dev)
@@ -220,7 +220,7 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
             opt.step()
 
     lam = cfg.joint_stage.lam
-    mu = lam * cfg.joint_stage.inverse_ratio  # as stage 3 weighs Ψ; no Ψ without it
+    mu = inverse_weight(cfg, lam)  # as stage 3 weighs Ψ; no Ψ without it
     psi = InverseMLP(128) if mu else None
     opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
 

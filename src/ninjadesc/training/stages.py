@@ -115,6 +115,11 @@ def joint_lr(cfg: Config) -> float:
     return cfg.joint_stage.lr_sift if cfg.base == "sift" else cfg.joint_stage.lr
 
 
+def inverse_weight(cfg: Config, lam: float) -> float:
+    """Ψ's term's own weight in the Θ-step: λ · ``joint_stage.inverse_ratio`` (0 without λ: no Ψ)."""
+    return lam * cfg.joint_stage.inverse_ratio
+
+
 # --------------------------------------------------------------------------- stage 1
 def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescriptors, cfg: Config, folder: Path,
                   d: DistInfo, resume: bool = False, metadata: dict | None = None) -> dict[str, Any]:
@@ -307,7 +312,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         raise NinjaError(f"joint_stage.phi_steps must be at least 1, got {jc.phi_steps}")
     if jc.inverse_ratio < 0:
         raise NinjaError(f"joint_stage.inverse_ratio must be 0 (off) or positive, got {jc.inverse_ratio}")
-    mu = lam * jc.inverse_ratio  # Ψ's term's own weight; none without λ, so λ = 0 trains no Ψ
+    mu = inverse_weight(cfg, lam)  # none without λ, so λ = 0 trains no Ψ
     models, optimizers = {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi}
     psi = opt_psi = None
     if mu:
