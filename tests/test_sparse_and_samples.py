@@ -1,10 +1,13 @@
+import pytest
 import torch
 from conftest import photo
 
 from ninjadesc.data.images import ImageSet, image_set
 from ninjadesc.features.descriptors import build_base
 from ninjadesc.features.samples import compute_sample, prepare_samples
-from ninjadesc.features.sparse import map_pixels, sparse_map, winners
+from ninjadesc.features.sparse import SparseMaps, map_pixels, sparse_conv3x3, sparse_map, winners
+from ninjadesc.models.inversion import apply_inversion
+from ninjadesc.models.unet import UNet
 
 
 def test_sparse_map_values_zeros_and_mask():
@@ -43,6 +46,58 @@ def test_sparse_map_is_differentiable_and_batched():
     maps.sum().backward()
     win = winners(px, valid, 8)
     assert torch.equal(desc.grad.abs().sum(-1) > 0, win)
+
+
+def _keypoints_with_borders_collisions_and_padding(b=3, k=40, c=6, s=9):
+    torch.manual_seed(0)
+    px = torch.randint(0, s, (b, k, 2))
+    px[0, 0], px[0, 1], px[0, 2] = torch.tensor([0, 0]), torch.tensor([s - 1, s - 1]), torch.tensor([0, s - 1])
+    px[1, 7] = px[1, 3]  # a collision: keypoint 3 writes, 7 is dropped
+    valid = torch.rand(b, k) > 0.2
+    valid[1, 3] = valid[1, 7] = True
+    return SparseMaps(px, torch.randn(b, k, c, requires_grad=True), valid, s)
+
+
+def test_sparse_conv3x3_is_the_dense_convolution_values_and_gradients():
+    maps = _keypoints_with_borders_collisions_and_padding()
+    w = torch.randn(5, 6, 3, 3, requires_grad=True)
+    dense = torch.nn.functional.conv2d(maps.dense(), w, padding=1)
+    sparse = sparse_conv3x3(w, maps)
+    assert sparse.shape == dense.shape == (3, 5, 9, 9) and sparse.dtype == torch.float32
+    assert torch.allclose(sparse, dense, atol=1e-5)
+    g = torch.randn_like(dense)  # the same upstream gradient through both
+    gd = torch.autograd.grad(dense, [maps.desc, w], g)
+    gs = torch.autograd.grad(sparse, [maps.desc, w], g)
+    assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(gd, gs))
+    # the dropped and the padded keypoints get no gradient, as with the dense maps
+    assert gs[0][1, 7].abs().sum() == 0 and gs[0][~maps.valid].abs().sum() == 0
+
+
+def test_unet_on_sparse_maps_equals_unet_on_dense_maps():
+    maps = _keypoints_with_borders_collisions_and_padding(s=16)
+    net = UNet(6, [4, 8, 8])
+    for mode in ("train", "eval"):
+        getattr(net, mode)()
+        a, b = net(maps.dense()), net(maps)
+        assert torch.allclose(a, b, atol=1e-5)
+        ga = torch.autograd.grad(a.sum(), [maps.desc, *net.parameters()])
+        gb = torch.autograd.grad(b.sum(), [maps.desc, *net.parameters()])
+        assert all(torch.allclose(x, y, rtol=1e-4, atol=1e-4 * float(x.abs().max())) for x, y in zip(ga, gb))
+    with pytest.raises(ValueError, match="divisible by 4"):
+        net(maps._replace(size=10))
+
+
+def test_apply_inversion_gives_sparse_maps_only_to_networks_that_take_them():
+    maps = _keypoints_with_borders_collisions_and_padding(s=16)
+    seen = []
+    plain = torch.nn.Sequential(torch.nn.Conv2d(6, 3, 3, padding=1))
+    plain.register_forward_pre_hook(lambda m, args: seen.append(type(args[0])))
+    out = apply_inversion(plain, maps)  # an arbitrary network: the dense maps
+    assert seen == [torch.Tensor] and torch.allclose(out, plain(maps.dense()))
+    net = UNet(6, [4, 8, 8]).eval()
+    net.register_forward_pre_hook(lambda m, args: seen.append(type(args[0])))
+    assert torch.allclose(apply_inversion(net, maps), net(maps.dense()), atol=1e-5)
+    assert seen[-2:] == [SparseMaps, torch.Tensor]  # apply_inversion gave the UNet the keypoints
 
 
 def test_map_pixels_halves_coordinates():

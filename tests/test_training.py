@@ -73,6 +73,7 @@ def _recon_now(ninja, phi, batch, size, a, p):
     """L_recon through a fixed Φ of Θ as the Θ-step sees it: training-mode BatchNorm with the
     statistics of the pairs (a, p), no dropout. (Eval mode would measure the running statistics,
     which ten steps leave mostly at their initial values, rather than the step's direction.)"""
+    from ninjadesc.models.inversion import apply_inversion
     from ninjadesc.training.stages import _sparse_maps
 
     n = copy.deepcopy(ninja).train()
@@ -81,7 +82,7 @@ def _recon_now(ninja, phi, batch, size, a, p):
             m.eval()
     with torch.no_grad():
         enc = MultiForward(n)(a, p, batch["desc"][batch["valid"]])[-1]
-        return float((phi.eval()(_sparse_maps(enc, batch, size)) - batch["image"]).abs().mean())
+        return float((apply_inversion(phi.eval(), _sparse_maps(enc, batch, size)) - batch["image"]).abs().mean())
 
 
 def test_theta_steps_at_large_lambda_raise_the_reconstruction_loss(data):

@@ -8,6 +8,8 @@ explicitly (a descriptor can legitimately sum to zero).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 
@@ -18,6 +20,38 @@ def map_pixels(xy: torch.Tensor, scale: float, size: int) -> torch.Tensor:
     block of source pixels that is averaged into one map pixel maps onto that pixel.
     """
     return torch.floor((xy + 0.5) * scale).long().clamp_(0, size - 1)
+
+
+class SparseMaps(NamedTuple):
+    """A batch of sparse maps kept as their keypoints: what :func:`sparse_map` would scatter.
+
+    px: ``(B, K, 2)`` long map pixels (x, y); desc: ``(B, K, C)``; valid: ``(B, K)`` bool; size: S.
+    An inversion network whose first layer is a 3×3 convolution runs that layer on the keypoints
+    alone (:func:`sparse_conv3x3`) instead of on ``(B, C, S, S)`` maps that are ~98 % zeros.
+    """
+
+    px: torch.Tensor
+    desc: torch.Tensor
+    valid: torch.Tensor
+    size: int
+
+    def dense(self) -> torch.Tensor:
+        """The ``(B, C, S, S)`` maps themselves (channels-last memory)."""
+        return sparse_map(self.px, self.desc, self.valid, self.size)[0]
+
+
+def _winning(px: torch.Tensor, valid: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``lin (B, K)`` flat pixel index into ``B·S·S`` (padding → the dump slot ``B·S·S``) and
+    ``win (B, K)`` bool, the keypoints that write their pixel under the collision rule."""
+    b, k = valid.shape
+    s = size
+    dev = valid.device
+    lin = (torch.arange(b, device=dev)[:, None] * (s * s) + px[..., 1] * s + px[..., 0])
+    lin = torch.where(valid, lin, torch.full_like(lin, b * s * s))
+    rank = torch.arange(k, device=dev).expand(b, k)
+    first = torch.full((b * s * s + 1,), k, dtype=torch.long, device=dev)
+    first.scatter_reduce_(0, lin.flatten(), rank.flatten(), reduce="amin")
+    return lin, (first[lin] == rank) & valid
 
 
 def sparse_map(px: torch.Tensor, desc: torch.Tensor, valid: torch.Tensor,
@@ -32,14 +66,7 @@ def sparse_map(px: torch.Tensor, desc: torch.Tensor, valid: torch.Tensor,
     b, k, c = desc.shape
     s = size
     dev = desc.device
-    px = px.to(dev)
-    valid = valid.to(dev)
-    lin = (torch.arange(b, device=dev)[:, None] * (s * s) + px[..., 1] * s + px[..., 0])
-    lin = torch.where(valid, lin, torch.full_like(lin, b * s * s))  # padding → a dump slot
-    rank = torch.arange(k, device=dev).expand(b, k)
-    first = torch.full((b * s * s + 1,), k, dtype=torch.long, device=dev)
-    first.scatter_reduce_(0, lin.flatten(), rank.flatten(), reduce="amin")
-    win = (first[lin] == rank) & valid
+    lin, win = _winning(px.to(dev), valid.to(dev), s)
     lin_w = lin[win]
     flat = desc.new_zeros(b * s * s, c)
     flat = flat.index_put((lin_w,), desc[win])
@@ -49,13 +76,33 @@ def sparse_map(px: torch.Tensor, desc: torch.Tensor, valid: torch.Tensor,
     return maps, mask.view(b, 1, s, s)
 
 
+def sparse_conv3x3(weight: torch.Tensor, maps: SparseMaps) -> torch.Tensor:
+    """``conv2d(maps.dense(), weight, padding=1)`` (no bias), computed from the keypoints alone.
+
+    weight: ``(O, C, 3, 3)``. A keypoint at pixel (y, x) with descriptor d adds ``W[:, :, i, j] · d``
+    to output pixel (y − i + 1, x − j + 1); outside the map is the zero padding. Returns
+    ``(B, O, S, S)`` float32 in channels-last memory, differentiable w.r.t. ``weight`` and
+    ``maps.desc``; equal to the dense convolution up to float rounding, at a fraction of its cost
+    (K·C·9·O multiply-adds per image instead of S²·C·9·O, and no dense map to build or cast).
+    """
+    b, _, c = maps.desc.shape
+    s, o = maps.size, weight.shape[0]
+    dev = maps.desc.device
+    px, valid = maps.px.to(dev), maps.valid.to(dev)
+    _, win = _winning(px, valid, s)
+    img = torch.arange(b, device=dev)[:, None].expand_as(valid)[win]
+    x, y = px[..., 0][win], px[..., 1][win]
+    with torch.autocast(dev.type, enabled=False):  # accumulate in float32, as the convolution does
+        taps = (maps.desc[win].float() @ weight.float().permute(1, 2, 3, 0).reshape(c, 9 * o)).view(-1, 3, 3, o)
+    out = taps.new_zeros(b * s * s, o)
+    for i in range(3):
+        for j in range(3):
+            yy, xx = y - i + 1, x - j + 1
+            inside = (yy >= 0) & (yy < s) & (xx >= 0) & (xx < s)
+            out = out.index_add(0, (img * (s * s) + yy * s + xx)[inside], taps[:, i, j][inside])
+    return out.view(b, s, s, o).permute(0, 3, 1, 2)
+
+
 def winners(px: torch.Tensor, valid: torch.Tensor, size: int) -> torch.Tensor:
     """``(B, K)`` bool: which keypoints survive the collision rule (for inspection and tests)."""
-    b, k = valid.shape
-    lin = px[..., 1] * size + px[..., 0]
-    lin = torch.where(valid, lin + torch.arange(b)[:, None] * size * size,
-                      torch.full_like(lin, b * size * size))
-    rank = torch.arange(k).expand(b, k)
-    first = torch.full((b * size * size + 1,), k, dtype=torch.long)
-    first.scatter_reduce_(0, lin.flatten(), rank.flatten(), reduce="amin")
-    return (first[lin] == rank) & valid
+    return _winning(px, valid, size)[1]

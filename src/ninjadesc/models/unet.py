@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from ninjadesc.features.sparse import SparseMaps, sparse_conv3x3
+
 
 def conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout),
@@ -34,10 +36,13 @@ class Up(nn.Module):
 
 
 class UNet(nn.Module):
-    """``forward(maps (B, C, S, S)) -> images (B, 3, S, S)`` in [0, 1].
+    """``forward(maps (B, C, S, S) or SparseMaps) -> images (B, 3, S, S)`` in [0, 1].
 
-    S must be divisible by ``2 ** (len(widths) - 1)``.
+    S must be divisible by ``2 ** (len(widths) - 1)``. Given :class:`SparseMaps`, the first
+    convolution runs on the keypoints alone (:func:`sparse_conv3x3`), the same layer and weights.
     """
+
+    accepts_sparse_maps = True
 
     def __init__(self, in_channels: int = 128, widths: list[int] | tuple[int, ...] = (64, 128, 256, 512, 1024)):
         super().__init__()
@@ -54,10 +59,15 @@ class UNet(nn.Module):
     def divisor(self) -> int:
         return 2 ** (len(self.widths) - 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.shape[-1] % self.divisor or x.shape[-2] % self.divisor:
-            raise ValueError(f"UNet input side must be divisible by {self.divisor}, got {tuple(x.shape[-2:])}")
-        skips = [self.inc(x)]
+    def forward(self, x: torch.Tensor | SparseMaps) -> torch.Tensor:
+        side = (x.size, x.size) if isinstance(x, SparseMaps) else tuple(x.shape[-2:])
+        if side[0] % self.divisor or side[1] % self.divisor:
+            raise ValueError(f"UNet input side must be divisible by {self.divisor}, got {side}")
+        if isinstance(x, SparseMaps):
+            conv, bn, relu = self.inc[0]
+            skips = [self.inc[1](relu(bn(sparse_conv3x3(conv.weight, x))))]
+        else:
+            skips = [self.inc(x)]
         for down in self.downs:
             skips.append(down(self.pool(skips[-1])))
         y = skips.pop()

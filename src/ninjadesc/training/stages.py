@@ -36,11 +36,11 @@ from ninjadesc.engine import DistInfo, Stage, epoch_batches, grouped_batches, ru
 from ninjadesc.evaluation.image_metrics import batch_metrics, summarise
 from ninjadesc.evaluation.patch_metrics import fpr95, pair_distances
 from ninjadesc.features.samples import SampleSet
-from ninjadesc.features.sparse import sparse_map
+from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
 from ninjadesc.losses import ReconstructionLoss, sos_loss
 from ninjadesc.models.inverse import INVERSE_LR, InverseMLP, fit_inverse, inverse_error
-from ninjadesc.models.inversion import build_inversion
+from ninjadesc.models.inversion import apply_inversion, build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, pair_sources
 from ninjadesc.utils import NinjaError, amp_dtype, autocast, progress, stable_int
@@ -178,13 +178,12 @@ def stage_inversion(ninja: NinjaNet, train: SampleSet, val: SampleSet, cfg: Conf
 
 
 # --------------------------------------------------------------------------- stage 3
-def _sparse_maps(enc: torch.Tensor, batch: dict[str, torch.Tensor], size: int) -> torch.Tensor:
+def _sparse_maps(enc: torch.Tensor, batch: dict[str, torch.Tensor], size: int) -> SparseMaps:
     """Sparse maps of an image batch whose valid keypoints carry the descriptors ``enc`` (V, D)."""
     desc, valid = batch["desc"], batch["valid"]
     full = torch.zeros(desc.shape[0], desc.shape[1], enc.shape[-1], device=desc.device, dtype=enc.dtype)
     full[valid] = enc
-    maps, _ = sparse_map(batch["px"], full, valid, size)
-    return maps
+    return SparseMaps(batch["px"], full, valid, size)
 
 
 def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.optim.Optimizer, lam: float,
@@ -211,7 +210,7 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
         za, zp, enc = theta(a, p, x)
         if lam != 0:
             with autocast(dev, amp):
-                r, _ = recon(phi(_sparse_maps(enc, batch, size)), batch["image"])
+                r, _ = recon(apply_inversion(phi, _sparse_maps(enc, batch, size)), batch["image"])
             loss = loss - lam * r
             out["recon_theta"] = float(r.detach())
         if mu != 0:
@@ -246,7 +245,7 @@ def phi_step(ninja: NinjaNet, phi: nn.Module, phi_fwd: nn.Module, opt: torch.opt
     enc = encode_valid(ninja, batch)
     phi.train()
     with autocast(enc.device, amp):
-        r, _ = recon(phi_fwd(_sparse_maps(enc, batch, size)), batch["image"])
+        r, _ = recon(apply_inversion(phi_fwd, _sparse_maps(enc, batch, size)), batch["image"])
     opt.zero_grad(set_to_none=True)
     r.backward()
     opt.step()
