@@ -7,6 +7,7 @@ from typing import Callable
 import torch
 import torch.nn as nn
 
+from ninjadesc.engine import unwrap
 from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.models.unet import UNet
 from ninjadesc.models.uresnet import UResNet
@@ -20,7 +21,8 @@ ARCHS: dict[str, Callable[..., nn.Module]] = {
 
 def build_inversion(arch: str, in_channels: int = 128, widths: list[int] | None = None,
                     pretrained: bool = True, weights: str | None = None) -> nn.Module:
-    """An inversion network ``(B, C, S, S) maps or SparseMaps -> (B, 3, S, S)`` images in [0, 1]."""
+    """An inversion network ``(B, C, S, S) maps -> (B, 3, S, S)`` images in [0, 1] (run it with
+    :func:`apply_inversion`, which gives the UNet :class:`SparseMaps` instead)."""
     if arch not in ARCHS:
         raise NinjaError(f"unknown inversion architecture {arch!r}; choose one of {', '.join(ARCHS)}")
     return ARCHS[arch](in_channels, list(widths or [64, 128, 256, 512, 1024]), pretrained, weights)
@@ -28,9 +30,8 @@ def build_inversion(arch: str, in_channels: int = 128, widths: list[int] | None 
 
 def apply_inversion(phi: nn.Module, maps: SparseMaps) -> torch.Tensor:
     """``phi(maps)``: as :class:`SparseMaps` where the network takes them (``accepts_sparse_maps``,
-    as UNet and UResNet do; also through a DDP wrapper), as dense ``(B, C, S, S)`` maps otherwise."""
-    net = getattr(phi, "module", phi)
-    return phi(maps if getattr(net, "accepts_sparse_maps", False) else maps.dense())
+    as UNet does; also through a DDP wrapper), as dense ``(B, C, S, S)`` maps otherwise."""
+    return phi(maps if getattr(unwrap(phi), "accepts_sparse_maps", False) else maps.dense())
 
 
 def invert(phi: nn.Module, px: torch.Tensor, desc: torch.Tensor, valid: torch.Tensor,

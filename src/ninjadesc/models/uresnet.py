@@ -16,7 +16,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torchvision
 
-from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.utils import NinjaError
 from ninjadesc.weights import load_state_dict_file
 
@@ -60,9 +59,7 @@ def resnet50_encoder(pretrained: bool, weights: str | Path | None) -> tuple[torc
 
 
 class UResNet(nn.Module):
-    """``forward(maps (B, C, S, S) or SparseMaps) -> images (B, 3, S, S)`` in [0, 1]; S divisible by 16."""
-
-    accepts_sparse_maps = True  # made dense at once: its first layer is a residual block
+    """``forward(maps (B, C, S, S)) -> images (B, 3, S, S)`` in [0, 1]; S divisible by 16."""
 
     def __init__(self, in_channels: int = 128, pretrained: bool = True, weights: str | Path | None = None):
         super().__init__()
@@ -83,9 +80,7 @@ class UResNet(nn.Module):
     def _up(x: torch.Tensor) -> torch.Tensor:
         return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
 
-    def forward(self, x: torch.Tensor | SparseMaps) -> torch.Tensor:
-        if isinstance(x, SparseMaps):
-            x = x.dense()
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-1] % 16 or x.shape[-2] % 16:
             raise ValueError(f"UResNet input side must be divisible by 16, got {tuple(x.shape[-2:])}")
         s = self.squeeze(x)
