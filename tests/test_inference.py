@@ -253,3 +253,82 @@ def test_training_throughput_times_the_joint_step_the_preset_trains():
         assert r["attacker_images_per_s"]["per_s"] > 0 and r["joint_images_per_s"]["per_s"] > 0
         report = format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1}, "training": r})
         assert ("with Ψ's step" in report) is with_psi
+
+
+@pytest.fixture
+def residual_run(tmp_path):
+    """A run folder in the real format holding a residual SIFT NinjaNet (gate 0.8)."""
+    from ninjadesc.config import get_preset
+    from ninjadesc.engine import save_weights
+    from ninjadesc.features.descriptors import build_base
+
+    run = tmp_path / "residual"
+    run.mkdir()
+    cfg = get_preset("tiny").with_overrides({"ninja.residual": True})
+    cfg.save(run / "config.yaml")
+    save_weights(run / "ninjanet.safetensors", {"ninjanet": trained_like(4, residual=True)},
+                 {"base": build_base(cfg.base).key, "lambda": "10.0"})
+    (run / "inversion.safetensors").write_bytes(b"")  # must not be carried over
+    return run
+
+
+def test_soften_scales_the_residual_branch_only(residual_run, tmp_path):
+    from ninjadesc.evaluation.spec import load_run
+
+    _, _, net = load_run(residual_run)
+    x = unit(300)
+    branch = {}
+    hook = net.norm.register_forward_hook(lambda m, i, o: branch.setdefault("r", o))
+    with torch.no_grad():
+        full = net(x)
+    hook.remove()
+    gate = float(net.gate.detach())
+    assert gate == pytest.approx(0.8)
+    for t in (1.0, 0.5, 0.0):
+        r = CliRunner().invoke(cli, ["soften", "--run", str(residual_run), "--strength", str(t),
+                                     "--out", str(tmp_path / f"s{t}")])
+        assert r.exit_code == 0, r.output
+        assert "audit it" in r.output
+        _, _, soft = load_run(tmp_path / f"s{t}")  # the base check passes: the metadata is kept
+        with torch.no_grad():
+            y = soft(x)
+        # independent of the gate's code path: normalise(x + t·g·r) from the original branch output
+        assert torch.allclose(y, F.normalize(x + t * gate * branch["r"], dim=1), atol=1e-6)
+        rec = json.loads((tmp_path / f"s{t}" / "softened.json").read_text())
+        assert rec["strength"] == t and rec["gate"] == pytest.approx(gate)
+        assert rec["softened_gate"] == pytest.approx(t * gate)
+        assert not (tmp_path / f"s{t}" / "inversion.safetensors").exists()
+    assert torch.allclose(load_run(tmp_path / "s1.0")[2](x), full, atol=1e-7)
+    assert torch.allclose(load_run(tmp_path / "s0.0")[2](x), x, atol=1e-6)  # the base descriptor itself
+
+
+def test_softening_twice_multiplies_and_keeps_the_trained_run(residual_run, tmp_path):
+    from ninjadesc.soften import soften_run
+
+    soften_run(residual_run, 0.5, tmp_path / "a")
+    rec = soften_run(tmp_path / "a", 0.5, tmp_path / "b")
+    assert rec["strength"] == 0.25 and rec["softened_gate"] == pytest.approx(0.2)
+    assert rec["softened_from"] == str(residual_run.resolve())
+
+
+def test_soften_refuses_bad_input_and_loses_nothing(residual_run, run_folder, tmp_path):
+    from ninjadesc.soften import soften_run
+
+    with pytest.raises(NinjaError, match="no gate to soften"):
+        soften_run(run_folder, 0.5, tmp_path / "plain")
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(NinjaError, match="finite number ≥ 0"):
+            soften_run(residual_run, bad, tmp_path / "x")
+    with pytest.raises(NinjaError, match="not a training run folder"):
+        soften_run(tmp_path / "missing", 0.5, tmp_path / "y")
+    before = (residual_run / "ninjanet.safetensors").read_bytes()
+    with pytest.raises(NinjaError, match="new folder"):
+        soften_run(residual_run, 0.5, residual_run)
+    soften_run(residual_run, 0.5, tmp_path / "done")
+    kept = (tmp_path / "done" / "ninjanet.safetensors").read_bytes()
+    with pytest.raises(NinjaError, match="already holds a NinjaNet"):
+        soften_run(residual_run, 0.25, tmp_path / "done")
+    assert (tmp_path / "done" / "ninjanet.safetensors").read_bytes() == kept
+    assert (residual_run / "ninjanet.safetensors").read_bytes() == before
+    r = CliRunner().invoke(cli, ["soften", "--run", str(run_folder), "--strength", "0.5", "--out", str(tmp_path / "z")])
+    assert r.exit_code != 0 and "no gate to soften" in r.output

@@ -210,6 +210,21 @@ def export(run_dir, fmt, opset, out) -> None:
 
 @cli.command()
 @click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
+@click.option("--strength", required=True, type=float,
+              help="the residual gate's factor: 1 = the run itself, 0 = its base descriptor")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="the new run folder")
+def soften(run_dir, strength, out) -> None:
+    """A residual NinjaNet with its gate scaled by --strength, as a new run folder: more utility,
+    less privacy, no retraining. Measure both on the new folder (utility, attack)."""
+    from ninjadesc.soften import soften_run
+
+    r = soften_run(run_dir, strength, out)
+    click.echo(f"wrote {out}: gate {r['gate']:.4g} → {r['softened_gate']:.4g} (strength {r['strength']:g} of "
+               f"{r['softened_from']}); audit it with `ninjadesc attack --descriptor {out}` before use")
+
+
+@cli.command()
+@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences (repeatable)")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="the base's weight file, if moved")
