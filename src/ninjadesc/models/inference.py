@@ -15,6 +15,7 @@ enough that the activations stay in cache between layers.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -150,9 +151,22 @@ class FoldedNinjaNet(nn.Module):
 
 def _fused_available(x: torch.Tensor) -> bool:
     """oneDNN's fused linear + pointwise operator (what PyTorch's own CPU compiler emits; about a
-    third faster than addmm + ReLU in bf16, measured by `speed`): CPU tensors without autograd."""
+    third faster than addmm + ReLU in bf16, measured by `speed`): CPU tensors without autograd, on a
+    CPU where oneDNN can build it for their dtype."""
     return (x.device.type == "cpu" and not torch.is_grad_enabled() and torch.backends.mkldnn.is_available()
-            and hasattr(torch.ops.mkldnn, "_linear_pointwise"))
+            and hasattr(torch.ops.mkldnn, "_linear_pointwise") and _fused_builds(x.dtype))
+
+
+@functools.cache
+def _fused_builds(dtype: torch.dtype) -> bool:
+    """Whether the fused operator runs for ``dtype`` here: on x86 CPUs without bf16 (or AVX-512)
+    instructions oneDNN cannot create its bf16 primitive, and ``addmm`` must do the work instead."""
+    x, w, b = torch.zeros(1, 8, dtype=dtype), torch.zeros(8, 8, dtype=dtype), torch.zeros(8, dtype=dtype)
+    try:
+        torch.ops.mkldnn._linear_pointwise(x, w, b, "relu", [], "")
+    except RuntimeError:
+        return False
+    return True
 
 
 class _OnnxGraph(nn.Module):
