@@ -22,9 +22,8 @@ from typing import Any
 
 import torch
 
-from ninjadesc.config import Config
-from ninjadesc.engine import load_weights, save_weights
-from ninjadesc.models.ninjanet import NinjaNet
+from ninjadesc.engine import save_weights
+from ninjadesc.evaluation.spec import read_run
 from ninjadesc.utils import NinjaError, write_json
 
 
@@ -33,22 +32,17 @@ def soften_run(run: str | Path, strength: float, out: str | Path) -> dict[str, A
     Returns what ``out/softened.json`` records: the trained run, the strength relative to it, the
     gate before and after."""
     run, out = Path(run), Path(out)
-    cfg_file, net_file = run / "config.yaml", run / "ninjanet.safetensors"
-    if not cfg_file.is_file() or not net_file.is_file():
-        raise NinjaError(f"{run} is not a training run folder (needs config.yaml and ninjanet.safetensors)")
     if not math.isfinite(strength) or strength < 0:
         raise NinjaError(f"strength must be a finite number ≥ 0 (1 = the run itself, 0 = its base descriptor); "
                          f"got {strength}")
+    cfg, net, meta = read_run(run)
     if out.resolve() == run.resolve():
         raise NinjaError("--out must be a new folder, not the run itself")
     if (out / "ninjanet.safetensors").exists():
         raise NinjaError(f"{out} already holds a NinjaNet; choose another --out")
-    cfg = Config.load(cfg_file)
     if not cfg.ninja.residual:
         raise NinjaError(f"{run} holds a plain NinjaNet, which has no gate to soften; only a residual one "
                          f"(ninja.residual=true, the cpu preset's) can be softened")
-    net = NinjaNet.from_conf(cfg.ninja)
-    meta = load_weights(net_file, {"ninjanet": net})
     gate = float(net.gate.detach())
     with torch.no_grad():
         net.gate.mul_(strength)

@@ -127,25 +127,32 @@ def samples_from_features(ff: FeatureFile, images: ImageSet, cfg: Config) -> Sam
 
 
 # --------------------------------------------------------------------------- resolving
-def load_run(run: str | Path, device: torch.device | str = "cpu",
-             weights: str | Path | None = None) -> tuple[Config, BaseDescriptor, NinjaNet]:
-    """A trained run folder: its config, its base descriptor and its NinjaNet (eval mode).
-
-    Refuses a NinjaNet trained on another base (name or weights) than the one it is paired with.
-    """
+def read_run(run: str | Path) -> tuple[Config, NinjaNet, dict[str, str]]:
+    """A trained run folder's config, its NinjaNet (on the CPU, as built) and the metadata of its
+    weights, without building the base descriptor."""
     run = Path(run)
     cfg_file, net_file = run / "config.yaml", run / "ninjanet.safetensors"
     if not cfg_file.is_file() or not net_file.is_file():
         raise NinjaError(f"{run} is not a training run folder (needs config.yaml and ninjanet.safetensors; "
                          f"is training finished?)")
     cfg = Config.load(cfg_file)
-    base = build_base(cfg.base, weights if weights is not None else cfg.base_weights, device)
     net = NinjaNet.from_conf(cfg.ninja)
     meta = load_weights(net_file, {"ninjanet": net})
+    return cfg, net, meta
+
+
+def load_run(run: str | Path, device: torch.device | str = "cpu",
+             weights: str | Path | None = None) -> tuple[Config, BaseDescriptor, NinjaNet]:
+    """A trained run folder: its config, its base descriptor and its NinjaNet (eval mode).
+
+    Refuses a NinjaNet trained on another base (name or weights) than the one it is paired with.
+    """
+    cfg, net, meta = read_run(run)
+    base = build_base(cfg.base, weights if weights is not None else cfg.base_weights, device)
     trained_on = meta.get("base")
     if trained_on and trained_on != base.key:
-        raise NinjaError(f"{net_file} was trained on base {trained_on}, but the base here is {base.key}; "
-                         f"pass the weight file it was trained with")
+        raise NinjaError(f"{Path(run) / 'ninjanet.safetensors'} was trained on base {trained_on}, but the base here "
+                         f"is {base.key}; pass the weight file it was trained with")
     return cfg, base, net.to(device).eval()
 
 
