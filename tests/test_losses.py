@@ -5,7 +5,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ninjadesc.losses import ReconstructionLoss, distance_matrix, sos_loss
+from ninjadesc.losses import ReconstructionLoss, base_similarity_loss, distance_matrix, sos_loss, utility_loss
 
 
 def D(x, y):
@@ -125,6 +125,37 @@ class TwoTaps(nn.Module):
 
     def forward(self, x):
         return [x, 2 * F.avg_pool2d(x, 2)]
+
+
+def test_base_similarity_loss_hand_worked_and_loop_reference():
+    # three 2-D base descriptors (unnormalised: the loss normalises them) and their NinjaDescs
+    x = torch.tensor([[2.0, 0.0], [0.0, 3.0], [1.0, 1.0]])
+    z = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    # base cosines: (1,2) 0, (1,3) 1/√2, (2,3) 1/√2; NinjaDesc: (1,2) 1, (1,3) 0, (2,3) 0
+    expect = (1.0 + 0.5 + 0.5) / 3  # each unordered pair appears twice among the 6 off-diagonal entries
+    assert float(base_similarity_loss(z, x)) == pytest.approx(expect)
+
+    g = torch.Generator().manual_seed(3)
+    x, z = torch.rand(7, 5, generator=g), F.normalize(torch.randn(7, 4, generator=g), dim=1)
+    xs, zs = F.normalize(x, dim=1).tolist(), z.tolist()
+    dot = lambda u, v: sum(a * b for a, b in zip(u, v))  # noqa: E731
+    slow = sum((dot(zs[i], zs[j]) - dot(xs[i], xs[j])) ** 2 for i in range(7) for j in range(7) if i != j) / 42
+    assert float(base_similarity_loss(z, x)) == pytest.approx(slow, rel=1e-5)
+    assert float(base_similarity_loss(F.normalize(x, dim=1), x)) == pytest.approx(0.0, abs=1e-7)  # identity: 0
+    with pytest.raises(ValueError, match="at least two"):
+        base_similarity_loss(z[:1], x[:1])
+
+
+def test_utility_loss_is_sos_plus_the_weighted_base_term():
+    g = torch.Generator().manual_seed(4)
+    a, p = torch.rand(16, 8, generator=g), torch.rand(16, 8, generator=g)
+    za, zp = F.normalize(torch.randn(16, 6, generator=g), dim=1), F.normalize(torch.randn(16, 6, generator=g), dim=1)
+    off, parts = utility_loss(za, zp, a, p)
+    assert float(off) == float(sos_loss(za, zp)) and "keep" not in parts
+    on, parts = utility_loss(za, zp, a, p, keep_base=2.5)
+    keep = float(base_similarity_loss(torch.cat([za, zp]), torch.cat([a, p])))
+    assert parts["keep"] == pytest.approx(keep)
+    assert float(on) == pytest.approx(float(sos_loss(za, zp)) + 2.5 * keep)
 
 
 def test_reconstruction_loss_values_for_known_tensors():

@@ -473,3 +473,33 @@ def test_inverse_ratio_is_relative_to_lambda(data, tmp_path, monkeypatch):
         else:
             assert weights == [(0.0, 0.0)] * 2 and fits == [] and not has_psi
             assert all("val_inverse" not in h and "train_inverse_psi" not in h for h in r["history"])
+
+
+def test_keep_base_term_holds_the_base_geometry_in_theta_steps(data):
+    """``utility_stage.keep_base``: Θ-steps with the base-similarity term end nearer the base
+    descriptor's pairwise similarities than the same steps on the SOS loss alone (measured as the
+    steps see Θ: batch statistics, no dropout — 20 steps leave eval mode's running statistics
+    mostly at their initial values)."""
+    from ninjadesc.losses import base_similarity_loss
+
+    cfg = data.cfg
+    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    batch = data.train[torch.arange(4)]
+    phi = build_inversion("unet", 128, cfg.inversion.widths)
+
+    def keep_after(weight: float) -> float:
+        torch.manual_seed(0)
+        n = NinjaNet.from_conf(cfg.ninja)
+        opt = torch.optim.Adam(n.parameters(), lr=1e-3)
+        for _ in range(20):
+            theta_step(n, MultiForward(n), phi, opt, 0.0, a, p, batch, ReconstructionLoss(None), cfg.images.size,
+                       keep_base=weight)
+        n.train()
+        for m in n.modules():
+            if isinstance(m, nn.Dropout):
+                m.eval()
+        with torch.no_grad():
+            return float(base_similarity_loss(torch.cat(MultiForward(n)(a, p)), torch.cat([a, p])))
+
+    off, on = keep_after(0.0), keep_after(50.0)
+    assert on < 0.5 * off, (on, off)

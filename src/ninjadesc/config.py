@@ -117,6 +117,9 @@ class UtilityStageConf:
     lr: float = 1e-2
     batch: int = 1024
     epochs: int = 200
+    # weight of the base-similarity term in L_util, in stage 1 and in every Θ-step of stage 3
+    # (0: the paper's SOS loss alone); see ninjadesc.losses.base_similarity_loss
+    keep_base: float = 0.0
 
 
 @dataclass

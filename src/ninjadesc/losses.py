@@ -5,6 +5,9 @@ distance matrices, plus the second-order similarity regulariser on a kNN mask. M
 so that λ carries over between batch sizes.
 
 Reconstruction: ``MAE(Î, I) + w · mean_k MSE(ψ_k(Î), ψ_k(I))`` with a frozen perceptual backbone ψ.
+
+Optionally (``utility_stage.keep_base`` > 0) the utility loss also keeps the base descriptor's
+geometry: :func:`base_similarity_loss`, not part of the paper.
 """
 
 from __future__ import annotations
@@ -78,6 +81,36 @@ def sos_loss(anchor: torch.Tensor, positive: torch.Tensor, margin: float = 1.0, 
     if return_parts:
         return total, {"fos": float(fos.detach()), "sos": float(sos.detach())}
     return total
+
+
+def base_similarity_loss(z: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Mean squared change of the pairwise cosine similarities from base descriptors ``x (N, D0)``
+    to their NinjaDescs ``z (N, D)`` (unit rows), over the ``N (N − 1)`` off-diagonal pairs.
+
+    Whole-image matching keeps a match only when it is a *mutual* nearest neighbour among every
+    keypoint of both images, so it depends on how all descriptors sit relative to each other, not
+    only on the matching pairs the SOS loss sees; this term holds that arrangement near the base's.
+    """
+    n = z.shape[0]
+    if n < 2:
+        raise ValueError("the base-similarity loss needs at least two descriptors")
+    xn = F.normalize(x.float(), dim=1)
+    diff = z.float() @ z.float().t() - xn @ xn.t()
+    off = ~torch.eye(n, dtype=torch.bool, device=z.device)
+    return diff.pow(2)[off].mean()
+
+
+def utility_loss(za: torch.Tensor, zp: torch.Tensor, a: torch.Tensor, p: torch.Tensor,
+                 keep_base: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
+    """``L_util``: the SOS loss of NinjaDesc pairs ``za, zp (N, D)`` plus ``keep_base`` × the
+    base-similarity loss over all 2N descriptors (their base descriptors ``a, p (N, D0)``); the term
+    is skipped, not multiplied by zero, when ``keep_base`` is 0. Returns the total and its parts."""
+    total, parts = sos_loss(za, zp, return_parts=True)
+    if keep_base:
+        keep = base_similarity_loss(torch.cat([za, zp]), torch.cat([a, p]))
+        total = total + keep_base * keep
+        parts["keep"] = float(keep.detach())
+    return total, parts
 
 
 class ReconstructionLoss(nn.Module):

@@ -38,7 +38,7 @@ from ninjadesc.evaluation.patch_metrics import fpr95, pair_distances
 from ninjadesc.features.samples import SampleSet
 from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
-from ninjadesc.losses import ReconstructionLoss, sos_loss
+from ninjadesc.losses import ReconstructionLoss, utility_loss
 from ninjadesc.models.inverse import INVERSE_LR, InverseMLP, fit_inverse, inverse_error
 from ninjadesc.models.inversion import apply_inversion, build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
@@ -90,12 +90,14 @@ def validate_fpr95(ninja: NinjaNet, val: LabelledDescriptors) -> float:
     return fpr95(pair_distances(x, y), val.label)
 
 
-def validate_util(ninja: NinjaNet, val: LabelledDescriptors, batch: int) -> float:
-    """Mean SOS loss of eval-mode NinjaDesc over the positive validation pairs, in batches of
-    ``batch`` (the training batch, so that its hardest-in-batch mining is comparable)."""
-    x, y = ninja.encode(val.x[val.label]), ninja.encode(val.y[val.label])
-    losses = [float(sos_loss(x[i:i + batch], y[i:i + batch])) for i in range(0, x.shape[0] - 1, batch)
-              if x[i:i + batch].shape[0] >= 2]
+def validate_util(ninja: NinjaNet, val: LabelledDescriptors, batch: int, keep_base: float = 0.0) -> float:
+    """Mean ``L_util`` (:func:`~ninjadesc.losses.utility_loss`) of eval-mode NinjaDesc over the positive
+    validation pairs, in batches of ``batch`` (the training batch, so that its hardest-in-batch
+    mining is comparable)."""
+    a, p = val.x[val.label], val.y[val.label]
+    x, y = ninja.encode(a), ninja.encode(p)
+    losses = [float(utility_loss(x[i:i + batch], y[i:i + batch], a[i:i + batch], p[i:i + batch], keep_base)[0])
+              for i in range(0, x.shape[0] - 1, batch) if x[i:i + batch].shape[0] >= 2]
     return sum(losses) / len(losses) if losses else float("nan")
 
 
@@ -132,19 +134,20 @@ def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescript
     n_steps = max(1, len(pairs) // sc.batch)
 
     def train_epoch(epoch: int) -> dict[str, float]:
-        tot = {"loss": 0.0, "fos": 0.0, "sos": 0.0}
+        tot = {"loss": 0.0, "fos": 0.0, "sos": 0.0, **({"keep": 0.0} if sc.keep_base else {})}
         bar = progress(pair_batches(pairs, sc.batch, cfg, epoch, d), total=n_steps,
                        desc=f"stage 1 utility {epoch + 1}/{sc.epochs}", unit="step")
         steps = 0
         for idx in bar:
-            a, p = model(pairs.a[idx].to(dev), pairs.p[idx].to(dev))
-            loss, parts = sos_loss(a, p, return_parts=True)
+            xa, xp = pairs.a[idx].to(dev), pairs.p[idx].to(dev)
+            a, p = model(xa, xp)
+            loss, parts = utility_loss(a, p, xa, xp, sc.keep_base)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             tot["loss"] += float(loss.detach())
-            tot["fos"] += parts["fos"]
-            tot["sos"] += parts["sos"]
+            for k, v in parts.items():
+                tot[k] += v
             steps += 1
             bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         return {k: v / max(1, steps) for k, v in tot.items()}
@@ -189,10 +192,11 @@ def _sparse_maps(enc: torch.Tensor, batch: dict[str, torch.Tensor], size: int) -
 def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.optim.Optimizer, lam: float,
                a: torch.Tensor, p: torch.Tensor, batch: dict[str, torch.Tensor], recon: ReconstructionLoss,
                size: int, amp: torch.dtype | None = None, psi: nn.Module | None = None,
-               mu: float = 0.0) -> dict[str, float]:
+               mu: float = 0.0, keep_base: float = 0.0) -> dict[str, float]:
     """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ) − μ·L_inv(batch; Θ, Ψ)``
     with Φ and Ψ frozen. ``lam`` and ``mu`` are the two terms' own weights (:func:`stage_joint`
-    passes μ = λ · ``joint_stage.inverse_ratio``).
+    passes μ = λ · ``joint_stage.inverse_ratio``); ``keep_base`` is L_util's base-similarity weight
+    (``utility_stage.keep_base``, the same as in stage 1).
 
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);
     Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves the adversaries' weights'
@@ -220,7 +224,7 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
             out["inverse_theta"] = float(inv.detach())
     else:
         za, zp = theta(a, p)
-    util = sos_loss(za, zp)
+    util, _ = utility_loss(za, zp, a, p, keep_base)
     loss = util + loss
     opt.zero_grad(set_to_none=True)
     loss.backward(inputs=list(ninja.parameters()))
@@ -345,7 +349,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
-                           batches[0], recon, size, amp, psi, mu)
+                           batches[0], recon, size, amp, psi, mu, cfg.utility_stage.keep_base)
             r = sum(phi_step(ninja, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
             if psi is not None:
                 tot["inverse_theta"] += t["inverse_theta"]
@@ -370,7 +374,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         pred = predict(phi, enc_val, cfg.attack.batch, dev, amp)
         m = summarise(batch_metrics(pred, val.images))
         r = batched_recon(recon, pred, val.images, cfg.attack.batch, dev, amp)
-        u = validate_util(ninja, val_pairs, jc.patch_batch)
+        u = validate_util(ninja, val_pairs, jc.patch_batch, cfg.utility_stage.keep_base)
         out = {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
         if psi is not None:
             enc = enc_val.desc[enc_val.valid].to(dev)  # Θ′ on val's keypoints, as Φ saw them above
@@ -381,6 +385,8 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     if jc.select not in ("last", "fpr95"):
         raise NinjaError(f"unknown joint_stage.select {jc.select!r}; use last or fpr95")
     joint = {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}
+    if cfg.utility_stage.keep_base:  # only when on, so checkpoints from before the option still resume
+        joint["keep_base"] = cfg.utility_stage.keep_base
     stage = Stage("stage3_joint", models, optimizers, jc.epochs, train_epoch, validate, higher_is_better=False,
                   seed=seed, metadata={**(metadata or {}), "lambda": lam, "joint": joint},
                   keep="last" if jc.select == "last" else "best")
