@@ -118,7 +118,8 @@ class UtilityStageConf:
     batch: int = 1024
     epochs: int = 200
     # weight of the base-similarity term in L_util, in stage 1 and in every Θ-step of stage 3
-    # (0: the paper's SOS loss alone); see ninjadesc.losses.base_similarity_loss
+    # (0: the paper's SOS loss alone); see ninjadesc.losses.base_similarity_loss. At 1, 10 and 100
+    # it kept less whole-image MMA@3 after stage 1, not more (docs/frontier.md, section 2)
     keep_base: float = 0.0
 
 
