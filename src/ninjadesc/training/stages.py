@@ -349,7 +349,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
-                           batches[0], recon, size, amp, psi, mu, cfg.utility_stage.keep_base)
+                           batches[0], recon, size, amp, psi, mu, keep_base=cfg.utility_stage.keep_base)
             r = sum(phi_step(ninja, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
             if psi is not None:
                 tot["inverse_theta"] += t["inverse_theta"]
