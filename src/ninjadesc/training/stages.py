@@ -134,7 +134,7 @@ def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescript
     n_steps = max(1, len(pairs) // sc.batch)
 
     def train_epoch(epoch: int) -> dict[str, float]:
-        tot = {"loss": 0.0, "fos": 0.0, "sos": 0.0, **({"keep": 0.0} if sc.keep_base else {})}
+        tot = {"loss": 0.0, "fos": 0.0, "sos": 0.0}  # and every other part utility_loss reports
         bar = progress(pair_batches(pairs, sc.batch, cfg, epoch, d), total=n_steps,
                        desc=f"stage 1 utility {epoch + 1}/{sc.epochs}", unit="step")
         steps = 0
@@ -147,7 +147,7 @@ def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescript
             opt.step()
             tot["loss"] += float(loss.detach())
             for k, v in parts.items():
-                tot[k] += v
+                tot[k] = tot.get(k, 0.0) + v
             steps += 1
             bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         return {k: v / max(1, steps) for k, v in tot.items()}
