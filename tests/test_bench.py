@@ -102,3 +102,18 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
     assert "## Worst case over the attacks" in md and "## Faces" in md
     r = CliRunner().invoke(cli, args)  # every attack cell resumes
     assert r.exit_code == 0 and "nothing recomputed" in r.output
+
+
+def test_default_lams_follow_the_preset_and_bad_lams_are_refused(tmp_path):
+    from ninjadesc.bench import default_lams
+    from ninjadesc.config import get_preset
+
+    assert default_lams(get_preset("cpu")) == [0.0, 10.0, 100.0]  # the README's sweep
+    assert default_lams(get_preset("paper")) == [0.0, 1.0, 10.0]
+    cfg = get_preset("cpu")
+    cfg.joint_stage.lam = 0.0
+    assert default_lams(cfg) == [0.0]
+    for bad in ("ten", ","):
+        r = CliRunner().invoke(cli, ["bench", "--images", str(tmp_path), "--sequences", str(tmp_path),
+                                     "--lams", bad, "--out", str(tmp_path / "out")])
+        assert r.exit_code == 2 and "--lams" in r.output, r.output

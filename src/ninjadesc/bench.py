@@ -63,6 +63,13 @@ def lam_name(lam: float) -> str:
     return f"lam_{lam:g}"
 
 
+def default_lams(cfg: Config) -> list[float]:
+    """The λ sweep when none is given: 0 (stage 1 alone), the preset's λ (``joint_stage.lam``) and
+    ten times it, so that the default λ is always a cell and the curve spans a decade."""
+    lam = cfg.joint_stage.lam
+    return [0.0, lam, 10.0 * lam] if lam > 0 else [0.0]
+
+
 def lam_config(cfg: Config, lam: float) -> Config:
     """A λ cell's config. λ = 0 is stage 1 alone: a joint stage without the adversary's term
     would only continue stage 1 at a lower rate, at the cost of a full joint stage."""

@@ -388,7 +388,8 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
               help="HPatches-layout sequences for the utility rows (repeatable)")
 @click.option("--bases", default="sift,hardtfeat", show_default=True, help="comma-separated base descriptors")
 @click.option("--weights", "weights", multiple=True, metavar="NAME=FILE", help="weight file of a base (repeatable)")
-@click.option("--lams", default="0.1,1.0,2.5", show_default=True, help="comma-separated λ values")
+@click.option("--lams", default=None, help="comma-separated λ values [default: 0, the preset's λ "
+              "(joint_stage.lam) and 10× it; cpu: 0,10,100]")
 @click.option("--seeds", default=None, help="attacker seeds for the headline cells (raw, keypoints only, the default "
               "λ), e.g. 0,1,2; extra seeds add cells to the same folder")
 @click.option("--sfm", "sfm_dir", default=None, type=click.Path(file_okay=False),
@@ -404,8 +405,14 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
           seeds, sfm_dir, attacks, faces_dir, out, cache, cfg: Config) -> None:
     """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
-    from ninjadesc.bench import Bench
+    from ninjadesc.bench import Bench, default_lams
 
+    try:
+        lam_list = [float(x) for x in lams.split(",") if x.strip()] if lams else default_lams(cfg)
+    except ValueError:
+        raise click.UsageError(f"--lams takes comma-separated numbers, e.g. --lams 0,10,100; got {lams!r}") from None
+    if not lam_list:
+        raise click.UsageError("--lams needs at least one λ value, e.g. --lams 0,10,100")
     sets = resolve_images(cfg, ("train", "val", "test"), images_all, split,
                           {"train": train_images, "val": val_images, "test": test_images})
     w = {}
@@ -415,7 +422,6 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
             raise click.UsageError(f"--weights takes NAME=FILE, got {item!r}")
         w[name] = file
     base_list = [b.strip() for b in bases.split(",") if b.strip()]
-    lam_list = [float(x) for x in lams.split(",") if x.strip()]
     d = _dist_device(cfg)
     seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
