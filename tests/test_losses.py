@@ -5,7 +5,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ninjadesc.losses import ReconstructionLoss, base_similarity_loss, distance_matrix, sos_loss, utility_loss
+from ninjadesc.losses import (ReconstructionLoss, UtilityTerms, base_similarity_loss, distance_matrix, neighbour_loss,
+                              sos_loss, utility_loss)
 
 
 def D(x, y):
@@ -146,16 +147,60 @@ def test_base_similarity_loss_hand_worked_and_loop_reference():
         base_similarity_loss(z[:1], x[:1])
 
 
-def test_utility_loss_is_sos_plus_the_weighted_base_term():
+def test_neighbour_loss_hand_worked_and_loop_reference():
+    import math
+
+    # three 2-D base descriptors: cosines (1,2) 0, (1,3) 1/√2, (2,3) 1/√2; NinjaDesc cosines 1, 0, 0
+    x = torch.tensor([[2.0, 0.0], [0.0, 3.0], [1.0, 1.0]])
+    z = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    t, c = 0.5, 1 / math.sqrt(2)
+
+    def kl(p_logits, q_logits):  # KL between the softmaxes of two logit lists
+        p = [math.exp(v) / sum(math.exp(u) for u in p_logits) for v in p_logits]
+        q = [math.exp(v) / sum(math.exp(u) for u in q_logits) for v in q_logits]
+        return sum(pi * math.log(pi / qi) for pi, qi in zip(p, q))
+
+    # row 1 looks at (2, 3), row 2 at (1, 3), row 3 at (1, 2)
+    expect = (kl([0, c / t], [1 / t, 0]) + kl([0, c / t], [1 / t, 0]) + kl([c / t, c / t], [0, 0])) / 3
+    assert float(neighbour_loss(z, x, t)) == pytest.approx(expect, rel=1e-5)
+
+    g = torch.Generator().manual_seed(5)
+    x, z = torch.rand(6, 5, generator=g), F.normalize(torch.randn(6, 4, generator=g), dim=1)
+    xs, zs = F.normalize(x, dim=1).tolist(), z.tolist()
+    dot = lambda u, v: sum(a * b for a, b in zip(u, v))  # noqa: E731
+    slow = sum(kl([dot(xs[i], xs[j]) / 0.1 for j in range(6) if j != i], [dot(zs[i], zs[j]) / 0.1 for j in range(6) if j != i])
+               for i in range(6)) / 6
+    assert float(neighbour_loss(z, x, 0.1)) == pytest.approx(slow, rel=1e-4)
+    # the base's own arrangement costs nothing, at any scale of x; a permutation of it does
+    assert float(neighbour_loss(F.normalize(x, dim=1), 3 * x, 0.05)) == pytest.approx(0.0, abs=1e-5)
+    assert float(neighbour_loss(F.normalize(x, dim=1)[torch.randperm(6, generator=g)], x, 0.05)) > 0.01
+    z = z.clone().requires_grad_()
+    neighbour_loss(z, x, 0.05).backward()
+    assert torch.isfinite(z.grad).all() and z.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="at least two"):
+        neighbour_loss(z[:1], x[:1])
+    with pytest.raises(ValueError, match="temperature"):
+        neighbour_loss(z, x, 0.0)
+
+
+def test_utility_loss_is_sos_plus_the_weighted_terms():
     g = torch.Generator().manual_seed(4)
     a, p = torch.rand(16, 8, generator=g), torch.rand(16, 8, generator=g)
     za, zp = F.normalize(torch.randn(16, 6, generator=g), dim=1), F.normalize(torch.randn(16, 6, generator=g), dim=1)
+    z, x = torch.cat([za, zp]), torch.cat([a, p])
+    sos = float(sos_loss(za, zp))
     off, parts = utility_loss(za, zp, a, p)
-    assert float(off) == float(sos_loss(za, zp)) and "keep" not in parts
-    on, parts = utility_loss(za, zp, a, p, keep_base=2.5)
-    keep = float(base_similarity_loss(torch.cat([za, zp]), torch.cat([a, p])))
-    assert parts["keep"] == pytest.approx(keep)
-    assert float(on) == pytest.approx(float(sos_loss(za, zp)) + 2.5 * keep)
+    assert float(off) == sos and "keep" not in parts and "neighbours" not in parts
+    on, parts = utility_loss(za, zp, a, p, UtilityTerms(keep_base=2.5))
+    keep = float(base_similarity_loss(z, x))
+    assert parts["keep"] == pytest.approx(keep) and "neighbours" not in parts
+    assert float(on) == pytest.approx(sos + 2.5 * keep)
+    both, parts = utility_loss(za, zp, a, p, UtilityTerms(keep_base=2.5, keep_neighbours=0.5, temperature=0.2))
+    nb = float(neighbour_loss(z, x, 0.2))
+    assert parts["neighbours"] == pytest.approx(nb) and parts["keep"] == pytest.approx(keep)
+    assert float(both) == pytest.approx(sos + 2.5 * keep + 0.5 * nb)
+    narrow, parts = utility_loss(za, zp, a, p, UtilityTerms(margin=0.3))
+    assert float(narrow) == pytest.approx(float(sos_loss(za, zp, margin=0.3))) and float(narrow) < sos
 
 
 def test_reconstruction_loss_values_for_known_tensors():

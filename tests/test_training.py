@@ -12,7 +12,7 @@ from click.testing import CliRunner
 from ninjadesc.cli import cli
 from ninjadesc.data.images import image_set
 from ninjadesc.engine import DistInfo, load_weights
-from ninjadesc.losses import ReconstructionLoss
+from ninjadesc.losses import ReconstructionLoss, UtilityTerms, base_similarity_loss, neighbour_loss
 from ninjadesc.models.inversion import build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training import train as train_mod
@@ -475,31 +475,42 @@ def test_inverse_ratio_is_relative_to_lambda(data, tmp_path, monkeypatch):
             assert all("val_inverse" not in h and "train_inverse_psi" not in h for h in r["history"])
 
 
-def test_keep_base_term_holds_the_base_geometry_in_theta_steps(data):
-    """``utility_stage.keep_base``: Θ-steps with the base-similarity term end nearer the base
-    descriptor's pairwise similarities than the same steps on the SOS loss alone (measured as the
-    steps see Θ: batch statistics, no dropout — 20 steps leave eval mode's running statistics
+@pytest.mark.parametrize("term", ["keep_base", "keep_neighbours"])
+def test_base_terms_hold_the_base_arrangement_in_theta_steps(data, term):
+    """``utility_stage.keep_base`` / ``keep_neighbours``: Θ-steps with the term end nearer the base
+    descriptor's arrangement (by that term) than the same steps on the SOS loss alone (measured as
+    the steps see Θ: batch statistics, no dropout — 20 steps leave eval mode's running statistics
     mostly at their initial values)."""
-    from ninjadesc.losses import base_similarity_loss
-
+    measure = {"keep_base": base_similarity_loss, "keep_neighbours": neighbour_loss}[term]
     cfg = data.cfg
     a, p = data.pairs.a[:64], data.pairs.p[:64]
     batch = data.train[torch.arange(4)]
     phi = build_inversion("unet", 128, cfg.inversion.widths)
 
-    def keep_after(weight: float) -> float:
+    def term_after(weight: float) -> float:
         torch.manual_seed(0)
         n = NinjaNet.from_conf(cfg.ninja)
         opt = torch.optim.Adam(n.parameters(), lr=1e-3)
         for _ in range(20):
             theta_step(n, MultiForward(n), phi, opt, 0.0, a, p, batch, ReconstructionLoss(None), cfg.images.size,
-                       keep_base=weight)
+                       terms=UtilityTerms(**{term: weight}))
         n.train()
         for m in n.modules():
             if isinstance(m, nn.Dropout):
                 m.eval()
         with torch.no_grad():
-            return float(base_similarity_loss(torch.cat(MultiForward(n)(a, p)), torch.cat([a, p])))
+            return float(measure(torch.cat(MultiForward(n)(a, p)), torch.cat([a, p])))
 
-    off, on = keep_after(0.0), keep_after(50.0)
+    off, on = term_after(0.0), term_after(50.0)
     assert on < 0.5 * off, (on, off)
+
+
+def test_utility_terms_come_from_the_utility_stage_settings():
+    from ninjadesc.config import get_preset
+    from ninjadesc.training.stages import utility_terms
+
+    cfg = get_preset("tiny")
+    assert utility_terms(cfg) == UtilityTerms()
+    cfg.utility_stage.keep_neighbours, cfg.utility_stage.neighbour_temperature = 2.0, 0.1
+    cfg.utility_stage.margin = 0.5
+    assert utility_terms(cfg) == UtilityTerms(margin=0.5, keep_base=0.0, keep_neighbours=2.0, temperature=0.1)

@@ -117,10 +117,15 @@ class UtilityStageConf:
     lr: float = 1e-2
     batch: int = 1024
     epochs: int = 200
+    margin: float = 1.0  # the SOS loss's triplet margin (a distance between unit descriptors, 0..2)
     # weight of the base-similarity term in L_util, in stage 1 and in every Θ-step of stage 3
     # (0: the paper's SOS loss alone); see ninjadesc.losses.base_similarity_loss. At 1, 10 and 100
     # it kept less whole-image MMA@3 after stage 1, not more (docs/frontier.md, section 2)
     keep_base: float = 0.0
+    # weight of the neighbour term (ninjadesc.losses.neighbour_loss: keep each descriptor's nearest
+    # base neighbours, at this softmax temperature on cosine similarities), in the same places
+    keep_neighbours: float = 0.0
+    neighbour_temperature: float = 0.05
 
 
 @dataclass

@@ -6,11 +6,14 @@ so that λ carries over between batch sizes.
 
 Reconstruction: ``MAE(Î, I) + w · mean_k MSE(ψ_k(Î), ψ_k(I))`` with a frozen perceptual backbone ψ.
 
-Optionally (``utility_stage.keep_base`` > 0) the utility loss also keeps the base descriptor's
-geometry: :func:`base_similarity_loss`, not part of the paper.
+Optionally the utility loss also holds on to the base descriptor's arrangement, neither part of the
+paper: all its pairwise similarities (:func:`base_similarity_loss`, ``utility_stage.keep_base``) or
+each descriptor's nearest neighbours (:func:`neighbour_loss`, ``utility_stage.keep_neighbours``).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -101,16 +104,61 @@ def base_similarity_loss(z: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return (sq.sum() - sq.diagonal().sum()) / (n * (n - 1))
 
 
+def neighbour_loss(z: torch.Tensor, x: torch.Tensor, temperature: float = 0.05) -> torch.Tensor:
+    """Mean over the ``N`` descriptors of ``KL(P_i ‖ Q_i)``, where ``P_i`` is the softmax over
+    ``j ≠ i`` of the base descriptors' cosine similarities ``x_i·x_j / temperature`` (``x (N, D0)``,
+    normalised here) and ``Q_i`` the same for the NinjaDescs ``z (N, D)`` (unit rows).
+
+    Mutual-nearest-neighbour matching of whole images, where most keypoints have no partner in the
+    other image, rejects many wrong matches because SIFT's neighbourhoods are uneven: a few *hub*
+    descriptors are the nearest neighbour of many, and only one of those can be mutual. This term
+    asks NinjaDesc to keep each descriptor's nearest neighbours (the hubs with them); a small
+    ``temperature`` looks only at the closest few.
+    """
+    n = z.shape[0]
+    if n < 2:
+        raise ValueError("the neighbour loss needs at least two descriptors")
+    if temperature <= 0:
+        raise ValueError("the neighbour loss's temperature must be positive")
+    xn = F.normalize(x.float(), dim=1)
+    # a large negative logit on the diagonal: a descriptor is not its own neighbour (exp → 0, and
+    # unlike −inf it leaves log P − log Q finite there)
+    off = torch.eye(n, device=z.device, dtype=torch.float32) * 1e4
+    log_p = F.log_softmax((xn @ xn.t()) / temperature - off, dim=1)
+    log_q = F.log_softmax((z.float() @ z.float().t()) / temperature - off, dim=1)
+    return (log_p.exp() * (log_p - log_q)).sum(dim=1).mean()
+
+
+@dataclass(frozen=True)
+class UtilityTerms:
+    """``L_util``'s settings (``utility_stage``'s): the SOS loss's triplet margin, and the weights of
+    the optional :func:`base_similarity_loss` and :func:`neighbour_loss` with the latter's
+    temperature. The defaults (margin 1, zero weights) are the paper's loss."""
+
+    margin: float = 1.0
+    keep_base: float = 0.0
+    keep_neighbours: float = 0.0
+    temperature: float = 0.05
+
+
 def utility_loss(za: torch.Tensor, zp: torch.Tensor, a: torch.Tensor, p: torch.Tensor,
-                 keep_base: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
-    """``L_util``: the SOS loss of NinjaDesc pairs ``za, zp (N, D)`` plus ``keep_base`` × the
-    base-similarity loss over all 2N descriptors (their base descriptors ``a, p (N, D0)``); the term
-    is skipped, not multiplied by zero, when ``keep_base`` is 0. Returns the total and its parts."""
-    total, parts = sos_loss(za, zp, return_parts=True)
-    if keep_base:
-        keep = base_similarity_loss(torch.cat([za, zp]), torch.cat([a, p]))
-        total = total + keep_base * keep
-        parts["keep"] = float(keep.detach())
+                 terms: UtilityTerms | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """``L_util``: the SOS loss of NinjaDesc pairs ``za, zp (N, D)`` (margin ``terms.margin``) plus, over all 2N descriptors
+    and their base descriptors ``a, p (N, D0)``, ``terms.keep_base`` × the base-similarity loss and
+    ``terms.keep_neighbours`` × the neighbour loss; a term is skipped, not multiplied by zero, when
+    its weight is 0. Returns the total and its parts."""
+    terms = terms or UtilityTerms()
+    total, parts = sos_loss(za, zp, margin=terms.margin, return_parts=True)
+    if terms.keep_base or terms.keep_neighbours:
+        z, x = torch.cat([za, zp]), torch.cat([a, p])
+        if terms.keep_base:
+            keep = base_similarity_loss(z, x)
+            total = total + terms.keep_base * keep
+            parts["keep"] = float(keep.detach())
+        if terms.keep_neighbours:
+            nb = neighbour_loss(z, x, terms.temperature)
+            total = total + terms.keep_neighbours * nb
+            parts["neighbours"] = float(nb.detach())
     return total, parts
 
 

@@ -38,7 +38,7 @@ from ninjadesc.evaluation.patch_metrics import fpr95, pair_distances
 from ninjadesc.features.samples import SampleSet
 from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
-from ninjadesc.losses import ReconstructionLoss, utility_loss
+from ninjadesc.losses import ReconstructionLoss, UtilityTerms, utility_loss
 from ninjadesc.models.inverse import INVERSE_LR, InverseMLP, fit_inverse, inverse_error
 from ninjadesc.models.inversion import apply_inversion, build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
@@ -90,13 +90,19 @@ def validate_fpr95(ninja: NinjaNet, val: LabelledDescriptors) -> float:
     return fpr95(pair_distances(x, y), val.label)
 
 
-def validate_util(ninja: NinjaNet, val: LabelledDescriptors, batch: int, keep_base: float = 0.0) -> float:
+def utility_terms(cfg: Config) -> UtilityTerms:
+    """L_util's optional terms as ``utility_stage`` sets them (the same in stage 1 and stage 3)."""
+    sc = cfg.utility_stage
+    return UtilityTerms(sc.margin, sc.keep_base, sc.keep_neighbours, sc.neighbour_temperature)
+
+
+def validate_util(ninja: NinjaNet, val: LabelledDescriptors, batch: int, terms: UtilityTerms | None = None) -> float:
     """Mean ``L_util`` (:func:`~ninjadesc.losses.utility_loss`) of eval-mode NinjaDesc over the positive
     validation pairs, in batches of ``batch`` (the training batch, so that its hardest-in-batch
     mining is comparable)."""
     a, p = val.x[val.label], val.y[val.label]
     x, y = ninja.encode(a), ninja.encode(p)
-    losses = [float(utility_loss(x[i:i + batch], y[i:i + batch], a[i:i + batch], p[i:i + batch], keep_base)[0])
+    losses = [float(utility_loss(x[i:i + batch], y[i:i + batch], a[i:i + batch], p[i:i + batch], terms)[0])
               for i in range(0, x.shape[0] - 1, batch) if x[i:i + batch].shape[0] >= 2]
     return sum(losses) / len(losses) if losses else float("nan")
 
@@ -132,6 +138,7 @@ def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescript
     model = wrap_ddp(MultiForward(ninja), d)
     opt = torch.optim.Adam(ninja.parameters(), lr=sc.lr, betas=(0.9, 0.999))
     n_steps = max(1, len(pairs) // sc.batch)
+    terms = utility_terms(cfg)
 
     def train_epoch(epoch: int) -> dict[str, float]:
         tot = {"loss": 0.0, "fos": 0.0, "sos": 0.0}  # and every other part utility_loss reports
@@ -141,7 +148,7 @@ def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescript
         for idx in bar:
             xa, xp = pairs.a[idx].to(dev), pairs.p[idx].to(dev)
             a, p = model(xa, xp)
-            loss, parts = utility_loss(a, p, xa, xp, sc.keep_base)
+            loss, parts = utility_loss(a, p, xa, xp, terms)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -192,11 +199,11 @@ def _sparse_maps(enc: torch.Tensor, batch: dict[str, torch.Tensor], size: int) -
 def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.optim.Optimizer, lam: float,
                a: torch.Tensor, p: torch.Tensor, batch: dict[str, torch.Tensor], recon: ReconstructionLoss,
                size: int, amp: torch.dtype | None = None, psi: nn.Module | None = None,
-               mu: float = 0.0, keep_base: float = 0.0) -> dict[str, float]:
+               mu: float = 0.0, terms: UtilityTerms | None = None) -> dict[str, float]:
     """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ) − μ·L_inv(batch; Θ, Ψ)``
     with Φ and Ψ frozen. ``lam`` and ``mu`` are the two terms' own weights (:func:`stage_joint`
-    passes μ = λ · ``joint_stage.inverse_ratio``); ``keep_base`` is L_util's base-similarity weight
-    (``utility_stage.keep_base``, the same as in stage 1).
+    passes μ = λ · ``joint_stage.inverse_ratio``); ``terms`` are L_util's optional terms
+    (:func:`utility_terms`, the same as in stage 1).
 
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);
     Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves the adversaries' weights'
@@ -224,7 +231,7 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
             out["inverse_theta"] = float(inv.detach())
     else:
         za, zp = theta(a, p)
-    util, _ = utility_loss(za, zp, a, p, keep_base)
+    util, _ = utility_loss(za, zp, a, p, terms)
     loss = util + loss
     opt.zero_grad(set_to_none=True)
     loss.backward(inputs=list(ninja.parameters()))
@@ -316,6 +323,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     if jc.inverse_ratio < 0:
         raise NinjaError(f"joint_stage.inverse_ratio must be 0 (off) or positive, got {jc.inverse_ratio}")
     mu = inverse_weight(cfg, lam)  # none without λ, so λ = 0 trains no Ψ
+    terms = utility_terms(cfg)
     models, optimizers = {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi}
     psi = opt_psi = None
     if mu:
@@ -349,7 +357,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
-                           batches[0], recon, size, amp, psi, mu, keep_base=cfg.utility_stage.keep_base)
+                           batches[0], recon, size, amp, psi, mu, terms=terms)
             r = sum(phi_step(ninja, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
             if psi is not None:
                 tot["inverse_theta"] += t["inverse_theta"]
@@ -374,7 +382,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         pred = predict(phi, enc_val, cfg.attack.batch, dev, amp)
         m = summarise(batch_metrics(pred, val.images))
         r = batched_recon(recon, pred, val.images, cfg.attack.batch, dev, amp)
-        u = validate_util(ninja, val_pairs, jc.patch_batch, cfg.utility_stage.keep_base)
+        u = validate_util(ninja, val_pairs, jc.patch_batch, terms)
         out = {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
         if psi is not None:
             enc = enc_val.desc[enc_val.valid].to(dev)  # Θ′ on val's keypoints, as Φ saw them above
@@ -385,8 +393,14 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     if jc.select not in ("last", "fpr95"):
         raise NinjaError(f"unknown joint_stage.select {jc.select!r}; use last or fpr95")
     joint = {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}
-    if cfg.utility_stage.keep_base:  # only when on, so checkpoints from before the option still resume
-        joint["keep_base"] = cfg.utility_stage.keep_base
+    # L_util's optional terms only when on, so checkpoints from before the options still resume
+    if terms.margin != 1.0:
+        joint["margin"] = terms.margin
+    if terms.keep_base:
+        joint["keep_base"] = terms.keep_base
+    if terms.keep_neighbours:
+        joint["keep_neighbours"] = terms.keep_neighbours
+        joint["neighbour_temperature"] = terms.temperature
     stage = Stage("stage3_joint", models, optimizers, jc.epochs, train_epoch, validate, higher_is_better=False,
                   seed=seed, metadata={**(metadata or {}), "lambda": lam, "joint": joint},
                   keep="last" if jc.select == "last" else "best")
