@@ -13,7 +13,7 @@ from ninjadesc.config import get_preset
 from ninjadesc.data.sequences import read_sequence, read_sequences
 from ninjadesc.evaluation.hpatches import (evaluate_patch_tasks, generate_hpatches, matching, read_hpatches,
                                            write_hpatches)
-from ninjadesc.evaluation.mma import evaluate_mma, mutual_nn
+from ninjadesc.evaluation.mma import evaluate_mma, hubness, match_breakdown, mutual_nn
 from ninjadesc.evaluation.patch_metrics import average_precision, fpr95
 from ninjadesc.evaluation.spec import resolve
 from ninjadesc.utils import NinjaError
@@ -80,7 +80,44 @@ def test_mma_is_one_for_an_image_with_itself(tmp_path):
     m = evaluate_mma(resolve("raw:sift"), read_sequences(tmp_path), cfg)
     assert m["n_pairs"] == 1 and m["mean_matches"] > 20
     assert all(v == pytest.approx(1.0) for v in m["mma"].values())
+    # every match correct, every keypoint its own partner; SIFT's hubness a finite number
+    assert m["mean_correct"] == m["mean_matches"] and m["mean_wrong_with_partner"] == m["mean_wrong_without_partner"] == 0
+    assert m["mean_with_partner"] == m["mean_keypoints"] and m["breakdown_px"] == 3.0
+    assert np.isfinite(m["hubness"])
     assert m["mma_v"] == m["mma"] and m["mma_i"] is None
+
+
+def test_match_breakdown_hand_worked():
+    xy1 = torch.tensor([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 0.0]])
+    xy2 = torch.tensor([[0.0, 1.0], [10.0, 0.5], [50.0, 50.0]])
+    m = torch.tensor([[0, 0], [1, 2], [2, 1], [3, 2]])
+    # 0→0 is 1 px off: correct; 1→2 is wrong, but keypoint 1 has a partner (image-2 point 1, 0.5 px);
+    # keypoints 2 and 3 have none within 3 px (the nearest is 10 px away)
+    assert match_breakdown(xy1, xy2, m, torch.eye(3)) == {
+        "correct": 1, "wrong_with_partner": 1, "wrong_without_partner": 2, "with_partner": 2}
+    shift = torch.tensor([[1.0, 0, 10], [0, 1, 0], [0, 0, 1]])  # every keypoint moves 10 px right
+    assert match_breakdown(xy1, xy2, m, shift)["with_partner"] == 1  # only keypoint 0 lands on (10, 0.5)
+    assert match_breakdown(xy1, xy2[:0], m[:0], torch.eye(3)) == {
+        "correct": 0, "wrong_with_partner": 0, "wrong_without_partner": 0, "with_partner": 0}
+
+
+def test_hubness_is_the_skewness_of_the_k_occurrence():
+    from scipy.stats import skew
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.nn.functional.normalize(torch.randn(300, 16, generator=g), dim=1)
+    sim = x.double() @ x.double().t()
+    sim.fill_diagonal_(-2.0)
+    occ = np.bincount(sim.topk(5, dim=1).indices.flatten().numpy(), minlength=300)
+    assert hubness(x, k=5) == pytest.approx(float(skew(occ)), rel=1e-9)
+    # a hand-worked hub: e1 and e1 + e_j / 2 (j = 2..16); every e1 + e_j / 2 has e1 as its nearest
+    # neighbour (cosine 0.894 against 0.8), e1 has one of them: k-occurrences 15, 1 and fourteen 0s
+    star = torch.nn.functional.normalize(torch.eye(16)[:1] + torch.cat([torch.zeros(1, 16), torch.eye(16)[1:] / 2]), dim=1)
+    dev = np.array([15.0, 1.0] + [0.0] * 14) - 1.0
+    assert hubness(star, k=1) == pytest.approx(float((dev ** 3).mean() / (dev ** 2).mean() ** 1.5))
+    assert hubness(star, k=1) > 3 > hubness(x, k=1)
+    assert hubness(x, k=5, max_n=100) == hubness(x, k=5, max_n=100)  # the subset is seeded
+    assert np.isnan(hubness(x[:6], k=5))
 
 
 def test_mma_of_a_known_warp_is_high_for_sift(sequences):

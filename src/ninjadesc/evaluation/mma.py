@@ -6,6 +6,13 @@ of matches whose reprojection error is at most t pixels (a pair without matches 
 is the mean over pairs, reported overall and for the ``i_`` and ``v_`` sequences separately (means
 over their pairs), for t = 1 … 10, with the mean keypoints per image and matches per pair.
 
+Beside the protocol, two diagnostics of *why* a descriptor's precision moves (not part of MMA):
+at 3 px, each pair's matches split into correct ones, wrong ones whose image-1 keypoint has a
+partner (an image-2 keypoint within 3 px of its warp) and wrong ones whose keypoint has none; and
+the *hubness* of the descriptors (:func:`hubness`). On hard pairs most keypoints have no partner,
+and mutual nearest neighbours reject many of their matches only because a few hub descriptors are
+the nearest neighbour of many keypoints, of which at most one can be mutual.
+
 Pixel convention: errors are measured in the sequence's **own (native) pixels**, as D2-Net does.
 Keypoints are detected and described at a working resolution (longer side ≤ ``match_max_side``,
 recorded in the result), then mapped back to native pixels (pixel centres at integers,
@@ -59,6 +66,42 @@ def match_errors(xy1: torch.Tensor, xy2: torch.Tensor, matches: torch.Tensor, H:
     return (warp_points(xy1[matches[:, 0]], H) - xy2[matches[:, 1]].double()).norm(dim=1)
 
 
+BREAKDOWN_PX = 3.0  # the threshold of the match breakdown (MMA@3's)
+
+
+def match_breakdown(xy1: torch.Tensor, xy2: torch.Tensor, matches: torch.Tensor, H: torch.Tensor,
+                    t: float = BREAKDOWN_PX) -> dict[str, int]:
+    """Counts for one pair at ``t`` pixels: ``correct`` matches, ``wrong_with_partner`` (wrong, but
+    the image-1 keypoint has a partner: some image-2 keypoint within ``t`` of its warp),
+    ``wrong_without_partner``, and ``with_partner``, the image-1 keypoints that have one."""
+    if xy1.shape[0] == 0 or xy2.shape[0] == 0:
+        partner = torch.zeros(xy1.shape[0], dtype=torch.bool)
+    else:
+        partner = torch.cdist(warp_points(xy1, H), xy2.double()).min(dim=1).values <= t
+    ok = match_errors(xy1, xy2, matches, H) <= t if matches.shape[0] else torch.zeros(0, dtype=torch.bool)
+    has = partner[matches[:, 0]]
+    return {"correct": int(ok.sum()), "wrong_with_partner": int((~ok & has).sum()),
+            "wrong_without_partner": int((~ok & ~has).sum()), "with_partner": int(partner.sum())}
+
+
+def hubness(desc: torch.Tensor, k: int = 10, max_n: int = 4000, seed: int = 0) -> float:
+    """Skewness of the k-occurrence distribution (Radovanović et al., JMLR 2010) of unit
+    descriptors ``(N, D)``: how often each one is among the ``k`` nearest neighbours (by cosine,
+    itself excluded) of the others. 0 for an even spread; large when a few descriptors are the
+    neighbours of many. At most ``max_n`` descriptors, a seeded random subset. NaN below k + 2."""
+    if desc.shape[0] > max_n:
+        desc = desc[torch.randperm(desc.shape[0], generator=torch.Generator().manual_seed(seed))[:max_n]]
+    n = desc.shape[0]
+    if n < k + 2:
+        return float("nan")
+    sim = desc.double() @ desc.double().t()
+    sim.fill_diagonal_(-float("inf"))
+    occ = torch.bincount(sim.topk(k, dim=1).indices.flatten(), minlength=n).double()
+    dev = occ - occ.mean()
+    sd = dev.pow(2).mean().sqrt()
+    return float(dev.pow(3).mean() / sd.pow(3)) if sd > 0 else 0.0
+
+
 def pair_accuracy(xy1: torch.Tensor, xy2: torch.Tensor, matches: torch.Tensor, H: torch.Tensor,
                   thresholds: list[int]) -> list[float]:
     """Share of matches within each threshold (0 for every threshold when there is no match)."""
@@ -74,11 +117,13 @@ def evaluate_mma(descriptor: Descriptor, sequences: list[Sequence], cfg: Config,
     rows: list[dict[str, Any]] = []
     n_kp: list[int] = []
     scales: list[float] = []
+    descs: list[torch.Tensor] = []
 
     def native(name: str, img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         kp, desc, s = features_for_image(descriptor, name, img, cfg, detector)
         n_kp.append(len(kp))
         scales.append(min(s))
+        descs.append(desc.detach().float().cpu())
         return to_native(kp.xy, s), desc
 
     for seq in progress(sequences, desc=f"MMA {descriptor.label}", unit="seq"):
@@ -88,7 +133,7 @@ def evaluate_mma(descriptor: Descriptor, sequences: list[Sequence], cfg: Config,
             m = mutual_nn(d1, d2)
             acc = pair_accuracy(xy1, xy2, m, seq.H[k], thresholds)
             rows.append({"sequence": seq.name, "category": seq.category, "k": k + 1, "matches": int(m.shape[0]),
-                         "accuracy": acc})
+                         "accuracy": acc, **match_breakdown(xy1, xy2, m, seq.H[k])})
 
     def mean_curve(sel: list[dict]) -> dict[str, float] | None:
         if not sel:
@@ -102,6 +147,11 @@ def evaluate_mma(descriptor: Descriptor, sequences: list[Sequence], cfg: Config,
         "mma_v": mean_curve([r for r in rows if r["category"] == "v"]),
         "mean_keypoints": float(np.mean(n_kp)) if n_kp else 0.0,
         "mean_matches": float(np.mean([r["matches"] for r in rows])) if rows else 0.0,
+        # the breakdown at BREAKDOWN_PX, means per pair
+        **{f"mean_{key}": float(np.mean([r[key] for r in rows])) if rows else 0.0
+           for key in ("correct", "wrong_with_partner", "wrong_without_partner", "with_partner")},
+        "breakdown_px": BREAKDOWN_PX,
+        "hubness": _finite_or_none(hubness(torch.cat(descs))) if descs else None,  # pooled over every image
         "n_pairs": len(rows),
         "n_pairs_i": sum(r["category"] == "i" for r in rows),
         "n_pairs_v": sum(r["category"] == "v" for r in rows),
@@ -113,6 +163,10 @@ def evaluate_mma(descriptor: Descriptor, sequences: list[Sequence], cfg: Config,
                          for seq in sequences if (sel := [r for r in rows if r["sequence"] == seq.name])},
         "pairs": rows,
     }
+
+
+def _finite_or_none(v: float) -> float | None:
+    return v if np.isfinite(v) else None
 
 
 def to_native(xy: torch.Tensor, scale: tuple[float, float]) -> torch.Tensor:
