@@ -514,3 +514,15 @@ def test_utility_terms_come_from_the_utility_stage_settings():
     cfg.utility_stage.keep_neighbours, cfg.utility_stage.neighbour_temperature = 2.0, 0.1
     cfg.utility_stage.margin = 0.5
     assert utility_terms(cfg) == UtilityTerms(margin=0.5, keep_base=0.0, keep_neighbours=2.0, temperature=0.1)
+
+
+def test_stage3_resume_metadata_records_the_utility_settings_only_when_changed():
+    from ninjadesc.config import get_preset
+    from ninjadesc.training.stages import JOINT_RESUME_KEYS, joint_resume_metadata
+
+    cfg = get_preset("cpu")
+    assert set(joint_resume_metadata(cfg)) == set(JOINT_RESUME_KEYS)  # as before the options
+    cfg.utility_stage.margin, cfg.utility_stage.keep_neighbours = 0.5, 10.0
+    meta = joint_resume_metadata(cfg)
+    assert meta["margin"] == 0.5 and meta["keep_neighbours"] == 10.0 and meta["neighbour_temperature"] == 0.05
+    assert "keep_base" not in meta

@@ -117,13 +117,17 @@ class UtilityStageConf:
     lr: float = 1e-2
     batch: int = 1024
     epochs: int = 200
-    margin: float = 1.0  # the SOS loss's triplet margin (a distance between unit descriptors, 0..2)
+    # the SOS loss's triplet margin (a distance between unit descriptors, 0..2). At 1 nearly every
+    # triplet stays active and the hub descriptors, everyone's hardest negatives, are spread out,
+    # which costs whole-image mutual-NN precision; 0.5 kept more of it (docs/frontier.md, section 2)
+    margin: float = 1.0
     # weight of the base-similarity term in L_util, in stage 1 and in every Θ-step of stage 3
     # (0: the paper's SOS loss alone); see ninjadesc.losses.base_similarity_loss. At 1, 10 and 100
     # it kept less whole-image MMA@3 after stage 1, not more (docs/frontier.md, section 2)
     keep_base: float = 0.0
     # weight of the neighbour term (ninjadesc.losses.neighbour_loss: keep each descriptor's nearest
-    # base neighbours, at this softmax temperature on cosine similarities), in the same places
+    # base neighbours, at this softmax temperature on cosine similarities), in the same places; at
+    # 10 it kept SIFT's hubs and MMA@3, by keeping NinjaNet near SIFT (docs/frontier.md, section 2)
     keep_neighbours: float = 0.0
     neighbour_temperature: float = 0.05
 

@@ -300,6 +300,22 @@ JOINT_RESUME_KEYS = ("lr", "lr_sift", "lr_phi", "steps_per_epoch", "patch_batch"
                      "phi_reset_every", "phi_warmup", "select", "inverse_ratio")
 
 
+def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
+    """The settings a stage-3 checkpoint must share with the config that resumes it: the joint
+    stage's :data:`JOINT_RESUME_KEYS`, and L_util's settings where they differ from the paper's
+    (only then, so that checkpoints from before those options still resume)."""
+    jc, terms = cfg.joint_stage, utility_terms(cfg)
+    joint = {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}
+    if terms.margin != 1.0:
+        joint["margin"] = terms.margin
+    if terms.keep_base:
+        joint["keep_base"] = terms.keep_base
+    if terms.keep_neighbours:
+        joint["keep_neighbours"] = terms.keep_neighbours
+        joint["neighbour_temperature"] = terms.temperature
+    return joint
+
+
 def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescriptors, val_pairs: LabelledDescriptors,
                 train: SampleSet, val: SampleSet, cfg: Config, folder: Path, d: DistInfo, resume: bool = False,
                 metadata: dict | None = None, recon: ReconstructionLoss | None = None) -> dict[str, Any]:
@@ -392,15 +408,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
 
     if jc.select not in ("last", "fpr95"):
         raise NinjaError(f"unknown joint_stage.select {jc.select!r}; use last or fpr95")
-    joint = {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}
-    # L_util's optional terms only when on, so checkpoints from before the options still resume
-    if terms.margin != 1.0:
-        joint["margin"] = terms.margin
-    if terms.keep_base:
-        joint["keep_base"] = terms.keep_base
-    if terms.keep_neighbours:
-        joint["keep_neighbours"] = terms.keep_neighbours
-        joint["neighbour_temperature"] = terms.temperature
+    joint = joint_resume_metadata(cfg)
     stage = Stage("stage3_joint", models, optimizers, jc.epochs, train_epoch, validate, higher_is_better=False,
                   seed=seed, metadata={**(metadata or {}), "lambda": lam, "joint": joint},
                   keep="last" if jc.select == "last" else "best")
