@@ -514,6 +514,14 @@ def test_utility_terms_come_from_the_utility_stage_settings():
     cfg.utility_stage.keep_neighbours, cfg.utility_stage.neighbour_temperature = 2.0, 0.1
     cfg.utility_stage.margin = 0.5
     assert utility_terms(cfg) == UtilityTerms(margin=0.5, keep_base=0.0, keep_neighbours=2.0, temperature=0.1)
+    from ninjadesc.utils import NinjaError
+
+    for key, bad in (("margin", 0.0), ("margin", 3.0), ("keep_base", -1.0), ("keep_neighbours", -1.0),
+                     ("neighbour_temperature", 0.0)):
+        wrong = get_preset("tiny")
+        setattr(wrong.utility_stage, key, bad)
+        with pytest.raises(NinjaError, match=f"utility_stage.{key}"):
+            utility_terms(wrong)
 
 
 def test_stage3_resume_metadata_records_the_utility_settings_only_when_changed():

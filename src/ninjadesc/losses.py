@@ -143,10 +143,10 @@ class UtilityTerms:
 
 def utility_loss(za: torch.Tensor, zp: torch.Tensor, a: torch.Tensor, p: torch.Tensor,
                  terms: UtilityTerms | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """``L_util``: the SOS loss of NinjaDesc pairs ``za, zp (N, D)`` (margin ``terms.margin``) plus, over all 2N descriptors
-    and their base descriptors ``a, p (N, D0)``, ``terms.keep_base`` × the base-similarity loss and
-    ``terms.keep_neighbours`` × the neighbour loss; a term is skipped, not multiplied by zero, when
-    its weight is 0. Returns the total and its parts."""
+    """``L_util``: the SOS loss of NinjaDesc pairs ``za, zp (N, D)`` at margin ``terms.margin``,
+    plus, over all 2N descriptors and their base descriptors ``a, p (N, D0)``, ``terms.keep_base`` ×
+    the base-similarity loss and ``terms.keep_neighbours`` × the neighbour loss; a term is skipped,
+    not multiplied by zero, when its weight is 0. Returns the total and its parts."""
     terms = terms or UtilityTerms()
     total, parts = sos_loss(za, zp, margin=terms.margin, return_parts=True)
     if terms.keep_base or terms.keep_neighbours:

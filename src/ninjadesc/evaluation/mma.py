@@ -10,7 +10,7 @@ Beside the protocol, two diagnostics of *why* a descriptor's precision moves (no
 at 3 px, each pair's matches split into correct ones, wrong ones whose image-1 keypoint has a
 partner (an image-2 keypoint within 3 px of its warp) and wrong ones whose keypoint has none; and
 the *hubness* of the descriptors (:func:`hubness`). On hard pairs most keypoints have no partner,
-and mutual nearest neighbours reject many of their matches only because a few hub descriptors are
+and mutual nearest neighbours reject many of their matches because a few hub descriptors are
 the nearest neighbour of many keypoints, of which at most one can be mutual.
 
 Pixel convention: errors are measured in the sequence's **own (native) pixels**, as D2-Net does.

@@ -91,8 +91,15 @@ def validate_fpr95(ninja: NinjaNet, val: LabelledDescriptors) -> float:
 
 
 def utility_terms(cfg: Config) -> UtilityTerms:
-    """L_util's optional terms as ``utility_stage`` sets them (the same in stage 1 and stage 3)."""
+    """L_util's settings as ``utility_stage`` sets them (the same in stage 1 and stage 3)."""
     sc = cfg.utility_stage
+    if not 0 < sc.margin <= 2:
+        raise NinjaError(f"utility_stage.margin must be in (0, 2] (a distance between unit descriptors), got {sc.margin}")
+    for key in ("keep_base", "keep_neighbours"):
+        if getattr(sc, key) < 0:
+            raise NinjaError(f"utility_stage.{key} must be 0 (off) or positive, got {getattr(sc, key)}")
+    if sc.neighbour_temperature <= 0:
+        raise NinjaError(f"utility_stage.neighbour_temperature must be positive, got {sc.neighbour_temperature}")
     return UtilityTerms(sc.margin, sc.keep_base, sc.keep_neighbours, sc.neighbour_temperature)
 
 
@@ -202,7 +209,7 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
                mu: float = 0.0, terms: UtilityTerms | None = None) -> dict[str, float]:
     """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ) − μ·L_inv(batch; Θ, Ψ)``
     with Φ and Ψ frozen. ``lam`` and ``mu`` are the two terms' own weights (:func:`stage_joint`
-    passes μ = λ · ``joint_stage.inverse_ratio``); ``terms`` are L_util's optional terms
+    passes μ = λ · ``joint_stage.inverse_ratio``); ``terms`` are L_util's settings
     (:func:`utility_terms`, the same as in stage 1).
 
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);

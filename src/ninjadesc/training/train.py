@@ -37,7 +37,7 @@ from ninjadesc.losses import ReconstructionLoss
 from ninjadesc.models.inversion import build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, utility_pairs
-from ninjadesc.training.stages import stage_inversion, stage_joint, stage_utility
+from ninjadesc.training.stages import stage_inversion, stage_joint, stage_utility, utility_terms
 from ninjadesc.utils import NinjaError, environment, read_json, seed_everything, write_json
 
 log = logging.getLogger("ninjadesc")
@@ -61,6 +61,7 @@ class TrainData:
 def prepare(cfg: Config, train_images: ImageSet, val_images: ImageSet, d: DistInfo,
             cache_dir: str | Path | None = None, skip_bad: bool = False) -> TrainData:
     t0 = time.perf_counter()
+    utility_terms(cfg)  # bad L_util settings are refused before minutes of preparation
     seed_everything(cfg.runtime.seed)
     base = build_base(cfg.base, cfg.base_weights, "cpu")
     pairs, val_pairs = utility_pairs(cfg, base, train_images, val_images, cache_dir, skip_bad)
