@@ -119,7 +119,8 @@ class UtilityStageConf:
     epochs: int = 200
     # the SOS loss's triplet margin (a distance between unit descriptors, 0..2). At 1 nearly every
     # triplet stays active and the hub descriptors, everyone's hardest negatives, are spread out,
-    # which costs whole-image mutual-NN precision; 0.5 kept more of it (docs/frontier.md, section 2)
+    # which costs whole-image mutual-NN precision. 0.5 kept more of it after stage 1 and, through a
+    # 1,000-step joint stage, concealed more (docs/frontier.md, section 2); not yet run at 8,000
     margin: float = 1.0
     # weight of the base-similarity term in L_util, in stage 1 and in every Θ-step of stage 3
     # (0: the paper's SOS loss alone); see ninjadesc.losses.base_similarity_loss. At 1, 10 and 100
