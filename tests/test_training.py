@@ -207,6 +207,15 @@ def test_resume_refuses_a_checkpoint_of_other_settings(data, photo_sets, tmp_pat
     other = data.cfg.with_overrides({"joint_stage.lam": 2.0, "joint_stage.epochs": 3})
     with pytest.raises(NinjaError, match="lambda"):
         train_mod.main(other, tr, va, tmp_path / "run", DistInfo(), resume=True)
+    # another stage-1 setting (the weights do not record it) is refused before anything is overwritten
+    saved = (tmp_path / "run" / "config.yaml").read_text()
+    margin = data.cfg.with_overrides({"utility_stage.margin": 0.5})
+    with pytest.raises(NinjaError, match="utility_stage.margin is 1.0 there, 0.5 here"):
+        train_mod.main(margin, tr, va, tmp_path / "run", DistInfo(), resume=True)
+    assert (tmp_path / "run" / "config.yaml").read_text() == saved
+    assert train_mod.stages_12_mismatch(tmp_path / "run", data.cfg.with_overrides({"runtime.seed": 1})) is not None
+    assert train_mod.stages_12_mismatch(tmp_path / "run", other) is None  # stage 3's settings are its own
+    assert train_mod.stages_12_mismatch(tmp_path / "new", margin) is None  # nothing to resume
     # stage 3 from those stages 1–2: another λ is fine, another NinjaNet width is refused by name
     train_mod.main(other, tr, va, tmp_path / "lam2", DistInfo(), stages_from=tmp_path / "run")
     wider = other.with_overrides({"ninja.hidden": 2 * other.ninja.hidden})

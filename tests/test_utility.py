@@ -459,3 +459,19 @@ def test_labelled_pairs_draw_negatives_from_the_same_and_other_sequences():
     assert 0.35 < same / int(neg.sum()) < 0.65
     one_group = labelled_from_pairs(PatchPairs(a, p, torch.zeros(n, dtype=torch.long), xy), seed=0, same_share=0.5)
     assert (one_group.negative_kind[~one_group.label] == 1).all()  # nowhere else to draw from
+
+
+def test_utility_table_shows_the_breakdown_and_hubness():
+    from ninjadesc.evaluation.utility import table
+
+    row = {"label": "sift", "mma": {"1": 0.05, "3": 0.1469, "5": 0.2}, "mma_i": None, "mma_v": {"3": 0.15},
+           "mean_keypoints": 1234.4, "mean_matches": 163.2, "mean_correct": 27.44, "hubness": 5.641,
+           "verification_map": 0.5, "matching_map": None, "retrieval_map": None, "fpr95": 0.864}
+    head, rule, line = table([row]).splitlines()
+    cells = dict(zip([c.strip() for c in head.strip("|").split("|")], [c.strip() for c in line.strip("|").split("|")]))
+    assert rule.count("---") == len(cells) == 14
+    assert cells["MMA@3"] == "14.7" and cells["matches"] == "163" and cells["correct"] == "27.4"
+    assert cells["hubness"] == "5.64" and cells["MMA@3 i"] == "–" and cells["FPR95"] == "86.4"
+    # a row from before the breakdown (no such keys) shows dashes
+    old = {k: v for k, v in row.items() if k not in ("mean_correct", "hubness")}
+    assert table([old]).splitlines()[2].count("–") == 5

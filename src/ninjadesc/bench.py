@@ -53,7 +53,8 @@ from ninjadesc.evaluation.attack import load_attack, run_attack
 from ninjadesc.evaluation.spec import resolve
 from ninjadesc.evaluation.stats import mean_ci, paired_privacy, seed_mean
 from ninjadesc.evaluation.utility import UtilityData, evaluate_utility
-from ninjadesc.training.train import STAGES12_SECTIONS, prepare, train_stage_3, train_stages_12
+from ninjadesc.training.train import (STAGES12_SECTIONS, prepare, stages_12_mismatch, train_stage_3,
+                                      train_stages_12)
 from ninjadesc.utils import NinjaError, environment, read_json, write_json
 
 log = logging.getLogger("ninjadesc")
@@ -255,7 +256,8 @@ class Bench:
             r12 = read_json(s12 / "stages12.json")
         else:
             if self.d.is_main:
-                if (s12 / "stages12.json").is_file():  # finished with other settings: start afresh
+                # finished, or interrupted, with other settings: start afresh rather than mix them
+                if (s12 / "stages12.json").is_file() or stages_12_mismatch(s12, cfg) is not None:
                     _retire(s12)
                 s12.mkdir(parents=True, exist_ok=True)
                 cfg.save(s12 / "config.yaml")

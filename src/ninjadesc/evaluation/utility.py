@@ -139,21 +139,24 @@ def _fpr95(d: Descriptor, data: UtilityData) -> dict[str, Any]:
 
 
 def table(rows: list[dict[str, Any]]) -> str:
-    """A Markdown table of the headline utility numbers."""
-    head = "| descriptor | MMA@1 | MMA@3 | MMA@5 | MMA@3 i | MMA@3 v | kpts | matches | verif. mAP | match. mAP | retr. mAP | FPR95 |"
-    lines = [head, "|" + "---|" * 12]
+    """A Markdown table of the headline utility numbers: MMA (%), mean keypoints, mutual matches and
+    the matches correct at ``BREAKDOWN_PX`` per pair, hubness (k-occurrence skewness), mAPs and FPR95 (%)."""
+    head = ("| descriptor | MMA@1 | MMA@3 | MMA@5 | MMA@3 i | MMA@3 v | kpts | matches | correct | hubness | "
+            "verif. mAP | match. mAP | retr. mAP | FPR95 |")
+    lines = [head, "|" + "---|" * 14]
 
-    def f(v: Any, pct: bool = True) -> str:
+    def f(v: Any, pct: bool = True, digits: int = 0) -> str:
         if v is None:
             return "–"
-        return f"{100 * v:.1f}" if pct else f"{v:.0f}"
+        return f"{100 * v:.1f}" if pct else f"{v:.{digits}f}"
 
     for r in rows:
         mma = r["mma"] or {}
         lines.append(
             f"| {r['label']} | {f(mma.get('1'))} | {f(mma.get('3'))} | {f(mma.get('5'))} | "
             f"{f((r['mma_i'] or {}).get('3'))} | {f((r['mma_v'] or {}).get('3'))} | {f(r['mean_keypoints'], False)} | "
-            f"{f(r['mean_matches'], False)} | {f(r['verification_map'])} | {f(r['matching_map'])} | "
+            f"{f(r['mean_matches'], False)} | {f(r.get('mean_correct'), False, 1)} | {f(r.get('hubness'), False, 2)} | "
+            f"{f(r['verification_map'])} | {f(r['matching_map'])} | "
             f"{f(r['retrieval_map'])} | {f(r['fpr95'])} |")
     return "\n".join(lines) + "\n"
 

@@ -99,6 +99,18 @@ STAGES12_SECTIONS = ("base", "base_weights", "images", "keypoints", "ninja", "in
                      "utility_stage", "inversion_stage")
 
 
+def stages_12_mismatch(folder: Path, cfg: Config) -> str | None:
+    """Why the stage 1–2 checkpoints in ``folder`` cannot be resumed under ``cfg``, as a sentence;
+    None where they can or where there are none. Their weights record only the base, preset and
+    photos, so another stage-1–2 setting (an SOS margin, a patch count) or seed is read from the
+    ``config.yaml`` they were trained under."""
+    folder = Path(folder)
+    started = any((folder / s / "last.safetensors").is_file() for s in ("stage1_utility", "stage2_inversion"))
+    if not started or not (folder / "config.yaml").is_file():
+        return None
+    return config_difference(Config.load(folder / "config.yaml"), cfg, (*STAGES12_SECTIONS, "runtime.seed"))
+
+
 def load_stages_12(data: TrainData, folder: Path) -> tuple[NinjaNet, nn.Module]:
     """Θ and Φ as selected by stages 1 and 2 in ``folder`` (a run folder or a bench ``stages12``);
     refuses stages trained on another base, preset or stage-1–2 settings."""
@@ -158,6 +170,11 @@ def main(cfg: Config, train_images: ImageSet, val_images: ImageSet, out: str | P
     """Run the three stages (or stage 3 only, from the stages 1–2 of ``stages_from``)."""
     out = Path(out)
     t0 = time.perf_counter()
+    if resume and stages_from is None:  # checked before config.yaml is overwritten
+        why = stages_12_mismatch(out, cfg)
+        if why is not None:
+            raise NinjaError(f"cannot resume {out}: its stages 1–2 were trained with other settings ({why}); "
+                             f"resume with the same settings, or train into a new --out")
     if d.is_main:
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(out / "config.yaml")
