@@ -537,8 +537,9 @@ def test_stage3_resume_metadata_records_the_utility_settings_only_when_changed()
     from ninjadesc.config import get_preset
     from ninjadesc.training.stages import JOINT_RESUME_KEYS, joint_resume_metadata
 
-    cfg = get_preset("cpu")
+    cfg = get_preset("paper")
     assert set(joint_resume_metadata(cfg)) == set(JOINT_RESUME_KEYS)  # as before the options
+    assert joint_resume_metadata(get_preset("cpu"))["margin"] == 0.5  # the cpu preset's own margin
     cfg.utility_stage.margin, cfg.utility_stage.keep_neighbours = 0.5, 10.0
     meta = joint_resume_metadata(cfg)
     assert meta["margin"] == 0.5 and meta["keep_neighbours"] == 10.0 and meta["neighbour_temperature"] == 0.05

@@ -119,8 +119,8 @@ class UtilityStageConf:
     epochs: int = 200
     # the SOS loss's triplet margin (a distance between unit descriptors, 0..2). At 1 nearly every
     # triplet stays active and the hub descriptors, everyone's hardest negatives, are spread out,
-    # which costs whole-image mutual-NN precision. 0.5 kept more of it after stage 1 and, through a
-    # 1,000-step joint stage, concealed more (docs/frontier.md, section 2); not yet run at 8,000
+    # which costs whole-image mutual-NN precision. 0.5 keeps more of it and, through the joint stage,
+    # conceals more (docs/frontier.md, section 2): the cpu preset's margin; 1 is the paper's
     margin: float = 1.0
     # weight of the base-similarity term in L_util, in stage 1 and in every Θ-step of stage 3
     # (0: the paper's SOS loss alone); see ninjadesc.losses.base_similarity_loss. At 1, 10 and 100
@@ -322,14 +322,18 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # (λ ≤ 1 hardly moves privacy at this scale: L_recon is ~0.15 against an SOS loss of ~1)
         "ninja.residual": True,
         "joint_stage.lam": 10.0,
-        # an 8,000-step joint stage instead of the paper's 20 epochs, at rates 10× the paper's (Φ's as in
-        # stage 2): on validation it closes 62 % of the raw→floor gap where 1,000 / 4,000 / 6,000 steps
-        # close 25 / 44 / 55 %, at 85–89 % of raw MMA@3 throughout; a 10× Θ rate instead lets Θ beat
-        # its one adversary without hiding more
+        # the SOS loss's margin at 0.5 instead of 1 (stage 1 and every Θ-step): the wider margin's hinge
+        # is active on nearly every triplet and evens out the descriptors' hubs, which SIFT's mutual
+        # test needs; on validation, with Ψ below, 4,000 joint steps at margin 0.5 close more of the
+        # raw→floor gap than 8,000 at margin 1 at more of raw MMA@3 (91 % against 85 %), in half the time
+        "utility_stage.margin": 0.5,
+        # a 4,000-step joint stage instead of the paper's 20 epochs, at rates 10× the paper's (Φ's as in
+        # stage 2); at margin 1 and without Ψ, 1,000 / 4,000 / 8,000 steps close 25 / 44 / 62 % of the
+        # gap at 85–89 % of raw MMA@3; a 10× Θ rate instead lets Θ beat its one adversary without hiding more
         "joint_stage.lr": 1e-4,
         "joint_stage.lr_sift": 1e-4,
         "joint_stage.lr_phi": 1e-3,
-        "joint_stage.epochs": 32,
+        "joint_stage.epochs": 16,
         "joint_stage.steps_per_epoch": 250,
         "joint_stage.patch_batch": 512,
         "joint_stage.image_batch": 8,
