@@ -53,8 +53,8 @@ from ninjadesc.evaluation.attack import load_attack, run_attack
 from ninjadesc.evaluation.spec import resolve
 from ninjadesc.evaluation.stats import mean_ci, paired_privacy, seed_mean
 from ninjadesc.evaluation.utility import UtilityData, evaluate_utility
-from ninjadesc.training.train import (STAGES12_SECTIONS, prepare, stages_12_mismatch, train_stage_3,
-                                      train_stages_12)
+from ninjadesc.training.train import (STAGES12_RESUME_SECTIONS, STAGES12_SECTIONS, prepare, stages_12_mismatch,
+                                      train_stage_3, train_stages_12)
 from ninjadesc.utils import NinjaError, environment, read_json, write_json
 
 log = logging.getLogger("ninjadesc")
@@ -249,7 +249,7 @@ class Bench:
         self.did_work = True
         data = prepare(cfg, self.images["train"], self.images["val"], self.d, self.cache_dir, self.skip_bad)
         s12 = root / "stages12"
-        if _reusable(s12, "stages12.json", cfg, (*STAGES12_SECTIONS, "runtime.seed")):
+        if _reusable(s12, "stages12.json", cfg, STAGES12_RESUME_SECTIONS):
             from ninjadesc.training.train import load_stages_12
 
             theta0, phi0 = load_stages_12(data, s12)

@@ -97,6 +97,8 @@ def train_stages_12(data: TrainData, folder: Path, d: DistInfo, resume: bool = F
 # the settings stages 1–2 depend on (not stage 3's, nor the runtime's; another seed for stage 3 is fine)
 STAGES12_SECTIONS = ("base", "base_weights", "images", "keypoints", "ninja", "inversion", "recon", "pairs",
                      "utility_stage", "inversion_stage")
+# ... and the seed: the settings stage 1–2 checkpoints must share to be resumed or reused
+STAGES12_RESUME_SECTIONS = (*STAGES12_SECTIONS, "runtime.seed")
 
 
 def stages_12_mismatch(folder: Path, cfg: Config) -> str | None:
@@ -108,7 +110,7 @@ def stages_12_mismatch(folder: Path, cfg: Config) -> str | None:
     started = any((folder / s / "last.safetensors").is_file() for s in ("stage1_utility", "stage2_inversion"))
     if not started or not (folder / "config.yaml").is_file():
         return None
-    return config_difference(Config.load(folder / "config.yaml"), cfg, (*STAGES12_SECTIONS, "runtime.seed"))
+    return config_difference(Config.load(folder / "config.yaml"), cfg, STAGES12_RESUME_SECTIONS)
 
 
 def load_stages_12(data: TrainData, folder: Path) -> tuple[NinjaNet, nn.Module]:
