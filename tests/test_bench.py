@@ -1,13 +1,15 @@
 import json
+import shutil
 
 import pytest
 
 from click.testing import CliRunner
 
 from ninjadesc.cli import cli
+from ninjadesc.config import Config, load_config
 
 
-def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tmp_path):
+def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tmp_path, caplog):
     args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
             "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--bases", "sift",
             "--lams", "0,2.0", "--seeds", "0,1", "--preset", "tiny", "--set", "joint_stage.lam=2.0",
@@ -58,6 +60,17 @@ def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tm
         assert json.loads((out / cell / "metrics.json").read_text())["steps"] == (0 if "mean" in cell else 4), cell
     assert nets == {p: p.stat().st_mtime_ns for p in out.rglob("ninjanet.safetensors")}
     assert utility == (out / "sift" / "lam_2" / "utility" / "metrics.json").stat().st_mtime_ns
+    # stages 1–2 interrupted under another SOS margin are retired and retrained, not resumed
+    s12 = out / "sift" / "stages12"
+    (s12 / "stages12.json").unlink()
+    Config.load(s12 / "config.yaml").with_overrides({"utility_stage.margin": 0.25}).save(s12 / "config.yaml")
+    shutil.rmtree(out / "sift" / "lam_2")  # so that the bench needs stages 1–2 again
+    r = CliRunner().invoke(cli, [*args[:args.index("--lams")], "--lams", "2.0", *args[args.index("--seeds") + 2:]])
+    assert r.exit_code == 0, r.output
+    assert "cannot be reused (utility_stage.margin is 0.25 there" in caplog.text
+    assert Config.load(s12.with_name("stages12.stale") / "config.yaml").utility_stage.margin == 0.25
+    assert Config.load(s12 / "config.yaml").utility_stage.margin == load_config("tiny").utility_stage.margin
+    assert (s12 / "stages12.json").is_file() and (out / "sift" / "lam_2" / "metrics.json").is_file()
 
 
 @pytest.mark.shared

@@ -257,7 +257,12 @@ class Bench:
         else:
             if self.d.is_main:
                 # finished, or interrupted, with other settings: start afresh rather than mix them
-                if (s12 / "stages12.json").is_file() or stages_12_mismatch(s12, cfg) is not None:
+                done = s12 / "stages12.json"
+                why = (_stale(s12, read_json(done), cfg, STAGES12_RESUME_SECTIONS) if done.is_file()
+                       else stages_12_mismatch(s12, cfg))
+                if why is not None:
+                    log.warning("bench: %s cannot be reused (%s): retrained; the old one is in %s.stale", s12, why,
+                                s12.name)
                     _retire(s12)
                 s12.mkdir(parents=True, exist_ok=True)
                 cfg.save(s12 / "config.yaml")
