@@ -174,6 +174,7 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
     ax.set_ylabel("privacy: attacker SSIM ↓ (95 % CI)")
     ax.set_title("privacy–utility frontier", fontsize=9)
     bx.set_xscale("symlog", linthresh=0.1)
+    bx.set_xlim(left=-0.02)  # λ ≥ 0: symlog autoscale would add empty negative decades; a margin keeps λ = 0 whole
     bx.set_xlabel("λ")
     bx.set_ylabel("attacker SSIM ↓")
     bx.set_title("SSIM against λ (dotted: raw, dashed: floor)", fontsize=9)
