@@ -249,17 +249,17 @@ class Bench:
         self.did_work = True
         data = prepare(cfg, self.images["train"], self.images["val"], self.d, self.cache_dir, self.skip_bad)
         s12 = root / "stages12"
-        if _reusable(s12, "stages12.json", cfg, STAGES12_RESUME_SECTIONS):
+        done = s12 / "stages12.json"
+        r12 = read_json(done) if done.is_file() else None
+        # why these stages 1–2 cannot be reused: finished with other settings, or interrupted with them
+        why = _stale(s12, r12, cfg, STAGES12_RESUME_SECTIONS) if r12 is not None else stages_12_mismatch(s12, cfg)
+        if r12 is not None and why is None:
             from ninjadesc.training.train import load_stages_12
 
             theta0, phi0 = load_stages_12(data, s12)
-            r12 = read_json(s12 / "stages12.json")
         else:
             if self.d.is_main:
-                # finished, or interrupted, with other settings: start afresh rather than mix them
-                done = s12 / "stages12.json"
-                why = (_stale(s12, read_json(done), cfg, STAGES12_RESUME_SECTIONS) if done.is_file()
-                       else stages_12_mismatch(s12, cfg))
+                # start afresh rather than mix settings
                 if why is not None:
                     log.warning("bench: %s cannot be reused (%s): retrained; the old one is in %s.stale", s12, why,
                                 s12.name)
