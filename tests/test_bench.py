@@ -39,6 +39,12 @@ def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tm
         d = rows[k]["ssim_diff_vs_raw"]
         assert d["ci"][0] <= d["mean"] <= d["ci"][1]
         assert d["mean"] == pytest.approx(rows[k]["ssim"] - rows["raw"]["ssim"])
+    # SSIM along λ: one paired step (λ 0 → 2), stated in the report
+    curve = res["bases"]["sift"]["lambda_curve"]
+    (step,) = curve["steps"]
+    assert (step["from"], step["to"]) == (0, 2)
+    assert step["ssim_diff"] == pytest.approx(rows["lam_2"]["ssim"] - rows["lam_0"]["ssim"])
+    assert curve["monotone"] == (not step["rises"]) and "λ 0 → 2:" in (out / "report.md").read_text()
     att = json.loads((out / "sift" / "lam_2" / "attack" / "metrics.json").read_text())
     assert att["floor_ssim"] == res["bases"]["sift"]["floor_ssim"]
     html = (out / "report.html").read_text()

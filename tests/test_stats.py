@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from ninjadesc.evaluation.stats import mean_ci, paired_privacy, seed_mean
+from ninjadesc.bench import lambda_curve
+from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean
 
 
 def _numpy_bootstrap(raw, desc, floors, n=4000, seed=1):
@@ -54,3 +55,38 @@ def test_one_image_has_a_value_but_no_interval_and_floors_are_required():
     assert mean_ci([0.2, 0.2, 0.2]) == pytest.approx([0.2, 0.2])
     with pytest.raises(ValueError, match="floor"):
         paired_privacy([0.5, 0.6], [0.4, 0.5], [])
+
+
+def test_paired_diff_agrees_with_an_independent_resampling():
+    rng = np.random.default_rng(3)
+    a = 0.4 + 0.1 * rng.standard_normal(120)
+    b = a + 0.02 + 0.01 * rng.standard_normal(120)
+    out = paired_diff(a, b)
+    assert out["mean"] == pytest.approx(b.mean() - a.mean())
+    idx = np.random.default_rng(1).integers(0, a.size, (4000, a.size))
+    assert out["ci"] == pytest.approx(list(np.percentile(b[idx].mean(1) - a[idx].mean(1), [2.5, 97.5])), abs=0.001)
+    assert paired_diff([0.3], [0.5]) == {"mean": pytest.approx(0.2), "ci": None}
+    with pytest.raises(ValueError, match="same"):
+        paired_diff(a, b[:5])
+
+
+def test_lambda_curve_flags_a_rise_beyond_its_interval():
+    rng = np.random.default_rng(0)
+    base = 0.45 + 0.1 * rng.standard_normal(80)
+    noise = 0.005 * rng.standard_normal(80)
+
+    def row(lam, shift):
+        return {"lambda": lam, "ssim_per_image": (base + shift + noise).tolist()}
+
+    # λ order comes from the values, not the keys' order: 0 → 10 falls, 10 → 100 rises well beyond the noise
+    rows = {"raw": {}, "lam_100": row(100.0, -0.05), "lam_0": row(0.0, 0.0), "lam_10": row(10.0, -0.15)}
+    c = lambda_curve(rows)
+    assert [(s["from"], s["to"]) for s in c["steps"]] == [(0.0, 10.0), (10.0, 100.0)]
+    assert c["steps"][0]["ssim_diff"] == pytest.approx(-0.15) and not c["steps"][0]["rises"]
+    assert c["steps"][1]["ssim_diff"] == pytest.approx(0.10) and c["steps"][1]["rises"]
+    assert c["monotone"] is False
+    # a flat step within its interval is not a rise
+    flat = lambda_curve({"lam_0": row(0.0, 0.0), "lam_1": {"lambda": 1.0, "ssim_per_image": (base + 0.0001).tolist()},
+                         "lam_2": row(2.0, -0.1)})
+    assert flat["monotone"] is True
+    assert lambda_curve({"lam_0": row(0.0, 0.0)}) == {"steps": [], "monotone": None}

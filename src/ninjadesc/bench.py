@@ -51,7 +51,7 @@ from ninjadesc.data.images import ImageSet
 from ninjadesc.engine import DistInfo
 from ninjadesc.evaluation.attack import load_attack, run_attack
 from ninjadesc.evaluation.spec import resolve
-from ninjadesc.evaluation.stats import mean_ci, paired_privacy, seed_mean
+from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean
 from ninjadesc.evaluation.utility import UtilityData, evaluate_utility
 from ninjadesc.training.train import (STAGES12_RESUME_SECTIONS, STAGES12_SECTIONS, prepare, stages_12_mismatch,
                                       train_stage_3, train_stages_12)
@@ -494,6 +494,19 @@ def matrix_row(direct: dict[str, Any], matrix: dict[str, dict[str, Any]] | None)
     return {"attacks": attacks, "worst_case": {"ssim": attacks[worst]["ssim"], "attack": worst}}
 
 
+def lambda_curve(rows: dict[str, Any], seed: int = 0) -> dict[str, Any]:
+    """SSIM along λ: for each pair of neighbouring λs (ascending), the paired difference
+    SSIM(larger λ) − SSIM(smaller λ) over the test images with its 95 % CI, and ``monotone``: True
+    when no step rises beyond its interval (lower end > 0), the reading the λ knob needs."""
+    lams = sorted((r["lambda"], r) for k, r in rows.items() if k.startswith("lam_"))
+    steps = []
+    for (la, a), (lb, b) in zip(lams, lams[1:]):
+        d = paired_diff(a["ssim_per_image"], b["ssim_per_image"], seed)
+        rises = d["ci"] is not None and d["ci"][0] > 0
+        steps.append({"from": la, "to": lb, "ssim_diff": d["mean"], "ci": d["ci"], "rises": rises})
+    return {"steps": steps, "monotone": not any(s["rises"] for s in steps) if steps else None}
+
+
 def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
     out: dict[str, Any] = {"preset": bench.cfg.preset, "seed": bench.cfg.runtime.seed, "attack_seeds": bench.seeds,
                            "attacks": bench.attack_names,
@@ -540,7 +553,8 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
             walls += [m.get("wall_s") or 0 for sc in b["sfm"].values() for r in sc.values() for m in r.values()]
         total += sum(walls)
         out["bases"][base] = {"rows": rows, "floor_ssim": floor, "floor_from": "kponly" if rows["kponly"]["ssim"] >=
-                              rows["mean-image"]["ssim"] else "mean-image", "compute_s": sum(walls)}
+                              rows["mean-image"]["ssim"] else "mean-image", "compute_s": sum(walls),
+                              "lambda_curve": lambda_curve(rows, bench.cfg.runtime.seed)}
         if "sfm" in b:
             out["bases"][base]["sfm"] = {scene: {key: {kind: {k: m.get(k) for k in SFM_KEYS[kind]} for kind, m in r.items()}
                                                  for key, r in sc.items()} for scene, sc in b["sfm"].items()}

@@ -82,6 +82,19 @@ def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence
     return out
 
 
+def paired_diff(a: Sequence[float], b: Sequence[float], seed: int = 0) -> dict[str, Any]:
+    """Mean over images of ``b − a`` and its paired 95 % CI: a, b are per-image values ``(n,)`` of
+    the same images (e.g. two λs' SSIMs; negative = b is lower)."""
+    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if x.shape != y.shape or x.ndim != 1 or x.size == 0:
+        raise ValueError("paired_diff needs per-image lists of the same, non-empty set of images")
+
+    def diff(x_, y_, axis=-1):
+        return np.mean(y_, axis=axis) - np.mean(x_, axis=axis)
+
+    return {"mean": float(diff(x, y)), "ci": _ci((x, y), diff, seed)}
+
+
 def mean_ci(values: Sequence[float], seed: int = 0) -> list[float] | None:
     """95 % percentile-bootstrap interval of the mean of per-image values (None for one image)."""
     v = np.asarray(values, np.float64)

@@ -57,6 +57,22 @@ def privacy_table(results: dict[str, Any]) -> list[list[str]]:
     return rows
 
 
+def lambda_curve_text(results: dict[str, Any]) -> str:
+    """One sentence per base: SSIM's paired steps along λ and whether it falls monotonically."""
+    out = []
+    for base, b in results["bases"].items():
+        c = b.get("lambda_curve") or {}
+        if not c.get("steps"):
+            continue
+        steps = "; ".join(f"λ {s['from']:g} → {s['to']:g}: {s['ssim_diff']:+.3f} {_ci(s['ci'], '{:+.3f}')}"
+                          for s in c["steps"])
+        verdict = ("falls monotonically with λ within the 95 % intervals" if c["monotone"] else
+                   "does not fall monotonically with λ: it rises beyond the interval from " + ", ".join(
+                       f"λ {s['from']:g} to {s['to']:g}" for s in c["steps"] if s["rises"]))
+        out.append(f"{base}: SSIM {verdict} (paired differences, larger λ minus smaller: {steps}).")
+    return " ".join(out)
+
+
 def utility_table(results: dict[str, Any]) -> list[list[str]]:
     head = ["base", "descriptor", "MMA@1", "MMA@3", "MMA@5", "Δ MMA@3", "verif. mAP", "match. mAP", "retr. mAP",
             "mean mAP", "Δ mean mAP", "FPR95 %"]
@@ -233,10 +249,12 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
     pt, ut, st = privacy_table(results), utility_table(results), sfm_table(results)
     wt, ft = worst_case_table(results), faces_table(results)
     floors = "; ".join(f"{b}: {x['floor_ssim']:.3f} ({x['floor_from']})" for b, x in results["bases"].items())
+    curve = lambda_curve_text(results)
     md = [
         "# NinjaDesc benchmark", "", head, "", f"Command: `{results['command']}`", "",
         "## Privacy (fresh attacker trained from scratch on each descriptor; test photos)", "",
         markdown_table(pt), f"Descriptor-free floor SSIM (the better of keypoints-only and the mean image): {floors}.", "",
+        *([curve, ""] if curve else []),
         *(["## Worst case over the attacks", "", markdown_table(wt),
            "direct: a fresh attacker (mean over its seeds); long: the same at 4× the steps; uresnet: a UResNet "
            "attacker; adaptive: fine-tuned from the run's co-trained adversary; inverse-mlp / nn: the base "
@@ -268,7 +286,7 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>NinjaDesc benchmark</title><style>{style}</style>"
             f"</head><body><h1>NinjaDesc benchmark</h1><p>{html.escape(head)}</p><p>Command: <code>"
             f"{html.escape(results['command'])}</code></p><h2>Privacy</h2>{_html_table(pt)}<p>Descriptor-free floor SSIM: "
-            f"{html.escape(floors)}</p>"
+            f"{html.escape(floors)}</p>" + (f"<p>{html.escape(curve)}</p>" if curve else "")
             + (f"<h2>Worst case over the attacks</h2>{_html_table(wt)}" if wt else "")
             + (f"<h2>Faces</h2>{_html_table(ft)}{_img(out / 'faces.png')}" if ft else "")
             + f"<h2>Utility</h2>{_html_table(ut)}"
