@@ -29,6 +29,11 @@ def test_overrides_parse_yaml_scalars_and_types():
     assert cfg.utility_stage.lr == pytest.approx(1e-3) and isinstance(cfg.utility_stage.lr, float)
     assert cfg.inversion.widths == [4, 8]
     assert cfg.recon.weights is None and cfg.images.flip is False
+    # on the command line off / no are strings (YAML 1.1 would read booleans); true / false stay booleans
+    assert get_preset("tiny").with_overrides(["runtime.amp=off"]).runtime.amp == "off"
+    assert get_preset("tiny").with_overrides(["images.flip=False"]).images.flip is False
+    with pytest.raises(ValueError, match="must be of type bool"):
+        get_preset("tiny").with_overrides(["images.flip=no"])
 
 
 @pytest.mark.parametrize("bad, msg", [
@@ -45,6 +50,14 @@ def test_bad_overrides_are_clear(bad, msg):
 def test_unknown_preset():
     with pytest.raises(ValueError, match="unknown preset"):
         get_preset("huge")
+
+
+def test_an_unquoted_off_in_a_config_file_says_to_quote_it(tmp_path):
+    (tmp_path / "c.yaml").write_text("runtime:\n  amp: off\n")
+    with pytest.raises(ValueError, match="quote the value"):
+        load_config(config_file=tmp_path / "c.yaml")
+    (tmp_path / "c.yaml").write_text("runtime:\n  amp: 'off'\n")
+    assert load_config(config_file=tmp_path / "c.yaml").runtime.amp == "off"
 
 
 def test_load_config_from_file_with_overrides(tmp_path):

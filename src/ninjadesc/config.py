@@ -468,7 +468,12 @@ def _split_override(item: str) -> tuple[str, Any]:
     if "=" not in item:
         raise ValueError(f"override {item!r} must look like section.key=value")
     key, raw = item.split("=", 1)
-    return key.strip(), yaml.safe_load(raw)
+    value = yaml.safe_load(raw)
+    # YAML 1.1 reads on/off/yes/no as booleans: on the command line only true/false are, so that
+    # `--set runtime.amp=off` means the string (a bool key still refuses "off" with its type's message)
+    if isinstance(value, bool) and raw.strip().lower() not in ("true", "false"):
+        value = raw.strip()
+    return key.strip(), value
 
 
 def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
@@ -523,6 +528,9 @@ def _coerce(value: Any, type_name: Any, key: str) -> Any:
         if optional:
             return None
         raise ValueError(f"config key {key!r} cannot be empty")
+    if t == "str" and isinstance(value, bool):  # an unquoted off / no / yes / on in a YAML file
+        raise ValueError(f"config key {key!r} must be a string, got {value!r}: YAML reads unquoted "
+                         "on / off / yes / no as booleans, so quote the value (e.g. 'off')")
     try:
         if t == "float" and not isinstance(value, bool):
             return float(value)
