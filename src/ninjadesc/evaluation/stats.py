@@ -48,6 +48,11 @@ def _ci(samples: tuple[np.ndarray, ...], statistic, seed: int) -> list[float] | 
     return [lo, hi] if np.isfinite([lo, hi]).all() else None
 
 
+def _mean_diff(a, b, *rest, axis=-1):
+    """The bootstrap statistic mean(b) − mean(a) (further paired samples, e.g. floors, ride along unused)."""
+    return np.mean(b, axis=axis) - np.mean(a, axis=axis)
+
+
 def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence[Sequence[float]],
                    seed: int = 0) -> dict[str, Any]:
     """Means and 95 % CIs of ``diff`` and ``gap_closed`` (see module docstring).
@@ -62,9 +67,6 @@ def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence
     if not (r.shape == x.shape and all(f.shape == r.shape for f in fl)) or r.ndim != 1:
         raise ValueError("raw, descriptor and floor SSIMs must be per-image lists of the same images")
 
-    def diff(r_, x_, *f_, axis=-1):
-        return np.mean(x_, axis=axis) - np.mean(r_, axis=axis)
-
     def gap(r_, x_, *f_, axis=-1):
         floor = np.max(np.stack([np.mean(f, axis=axis) for f in f_]), axis=0)
         den = np.mean(r_, axis=axis) - floor
@@ -73,7 +75,7 @@ def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence
 
     samples = (r, x, *fl)
     out = {"n_images": int(r.size), "level": LEVEL, "resamples": N_RESAMPLES}
-    for name, fn in (("diff", diff), ("gap_closed", gap)):
+    for name, fn in (("diff", _mean_diff), ("gap_closed", gap)):
         point = float(fn(*samples))
         if not np.isfinite(point):
             out[name] = {"mean": None, "ci": None}
@@ -88,11 +90,7 @@ def paired_diff(a: Sequence[float], b: Sequence[float], seed: int = 0) -> dict[s
     x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if x.shape != y.shape or x.ndim != 1 or x.size == 0:
         raise ValueError("paired_diff needs per-image lists of the same, non-empty set of images")
-
-    def diff(x_, y_, axis=-1):
-        return np.mean(y_, axis=axis) - np.mean(x_, axis=axis)
-
-    return {"mean": float(diff(x, y)), "ci": _ci((x, y), diff, seed)}
+    return {"mean": float(_mean_diff(x, y)), "ci": _ci((x, y), _mean_diff, seed)}
 
 
 def mean_ci(values: Sequence[float], seed: int = 0) -> list[float] | None:
