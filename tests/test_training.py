@@ -245,13 +245,16 @@ def test_train_cli_bad_input_is_a_clear_error(tmp_path):
     assert r.exit_code == 2 and "does not exist" in r.output
 
 
-def test_torchrun_two_processes_match_single_process(photo_sets, tmp_path):
+@pytest.mark.parametrize("extra", [[], ["--set", "joint_stage.utility_projection=true"]], ids=["plain", "projected"])
+def test_torchrun_two_processes_match_single_process(photo_sets, tmp_path, extra):
+    """Two processes train what one does; with the utility projection too, whose Θ-step averages
+    the two gradients over the ranks itself."""
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NINJADESC_QUIET": "1"}
     # stage 1 at 1e-3: at the preset's 1e-2 the hardest-in-batch mining over these six photos'
     # near-duplicate patches is unstable, and mining over one 128 batch vs two 64 halves diverges
     # (val FPR95 0.62 vs 0.36); at 1e-3 both train steadily and are compared as they should be
     args = ["train", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
-            "--preset", "tiny", "--device", "cpu", "--set", "utility_stage.lr=0.001"]
+            "--preset", "tiny", "--device", "cpu", "--set", "utility_stage.lr=0.001", *extra]
     single = subprocess.run([sys.executable, "-m", "ninjadesc.cli", *args, "--out", str(tmp_path / "single")],
                             env=env, capture_output=True, text=True, timeout=600)
     assert single.returncode == 0, single.stderr[-2000:]
@@ -268,6 +271,9 @@ def test_torchrun_two_processes_match_single_process(photo_sets, tmp_path):
         # same data, same global batch, gradients averaged across ranks: only the batch-norm
         # statistics and the in-batch mining (over each rank's half batch) differ
         assert abs(ha[-1][key] - hb[-1][key]) < 0.1, (stage, ha[-1][key], hb[-1][key])
+    if extra:  # the projected steps ran, and logged the same kind of figures on both
+        for m in (a, b):
+            assert 0 <= m["stages"]["stage3_joint"]["history"][-1]["train_projected"] <= 1
 
 
 def test_joint_stage_phi_steps_and_adversary_reset(data, tmp_path, monkeypatch):
@@ -544,3 +550,94 @@ def test_stage3_resume_metadata_records_the_utility_settings_only_when_changed()
     meta = joint_resume_metadata(cfg)
     assert meta["margin"] == 0.5 and meta["keep_neighbours"] == 10.0 and meta["neighbour_temperature"] == 0.05
     assert "keep_base" not in meta
+
+
+def test_project_off_utility_by_hand():
+    """A hand-worked projection: a conflicting adversarial gradient loses its component along L_util's
+    gradient; one that does not conflict is left alone."""
+    from ninjadesc.training.stages import project_off_utility
+
+    g_util = torch.tensor([2.0, 0.0, 0.0])
+    g_adv, diag = project_off_utility(g_util, torch.tensor([-1.0, 1.0, 0.0]))
+    assert torch.allclose(g_adv, torch.tensor([0.0, 1.0, 0.0]))
+    assert diag["projected"] == 1.0
+    assert diag["cos_adv_util"] == pytest.approx(-1 / 2**0.5) and diag["adv_to_util"] == pytest.approx(2**0.5 / 2)
+    kept, diag = project_off_utility(g_util, torch.tensor([1.0, 1.0, 3.0]))
+    assert torch.equal(kept, torch.tensor([1.0, 1.0, 3.0])) and diag["projected"] == 0.0
+
+
+def test_projected_theta_step_leaves_utility_alone_at_first_order(data):
+    """With ``project`` the step's adversarial part is orthogonal to L_util's gradient wherever the
+    two conflicted, and equals the unprojected one where they did not — checked against L_util's
+    gradient taken on its own and the projection done with numpy."""
+    import numpy as np
+
+    from ninjadesc.losses import utility_loss
+
+    cfg = data.cfg.with_overrides({"ninja.dropout": 0.0})  # one forward, whatever the RNG
+    torch.manual_seed(0)
+    ninja = NinjaNet.from_conf(cfg.ninja)
+    phi = build_inversion("unet", 128, cfg.inversion.widths)
+    batch = data.train[torch.arange(4)]
+    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    recon = ReconstructionLoss(None)
+
+    def grad(n):  # the gradient the step applied (it stays on the parameters after opt.step())
+        return torch.cat([q.grad.reshape(-1) for q in n.parameters()]).double().numpy()
+
+    n_u = copy.deepcopy(ninja).train()
+    za, zp, _ = MultiForward(n_u)(a, p, batch["desc"][batch["valid"]])
+    utility_loss(za, zp, a, p)[0].backward()
+    g_u = torch.cat([q.grad.reshape(-1) for q in n_u.parameters()]).double().numpy()
+
+    seen = set()
+    # an untrained Φ hardly depends on the descriptors: a λ this large makes the adversarial gradient
+    # about the size of L_util's, so that it survives being read back from their float32 sum;
+    # a negative λ flips it, so one of the two conflicts
+    for lam in (5e5, -5e5):
+        steps = {}
+        for project in (False, True):
+            n = copy.deepcopy(ninja)
+            out = theta_step(n, MultiForward(n), phi, torch.optim.SGD(n.parameters(), lr=1.0), lam, a, p, batch,
+                             recon, cfg.images.size, project=project)
+            steps[project] = grad(n)
+        g_adv = steps[False] - g_u  # the plain step's gradient is g_util + g_adv
+        dot = float(g_u @ g_adv)
+        want = g_adv - dot / float(g_u @ g_u) * g_u if dot < 0 else g_adv
+        assert out["projected"] == float(dot < 0)
+        assert out["cos_adv_util"] == pytest.approx(dot / np.linalg.norm(g_u) / np.linalg.norm(g_adv), abs=1e-4)
+        got = steps[True] - g_u
+        assert np.allclose(got, want, atol=1e-5 * np.abs(want).max())
+        if dot < 0:
+            assert abs(g_u @ got) < 1e-4 * np.linalg.norm(g_u) * np.linalg.norm(got)
+        seen.add(dot < 0)
+    assert seen == {True, False}
+
+
+def test_joint_stage_with_utility_projection_logs_and_records_it(data, tmp_path):
+    """``joint_stage.utility_projection``: the projected Θ-steps' diagnostics go into every epoch's
+    log, the setting into the checkpoint's resume metadata (so a plain run cannot resume it), and
+    λ = 0 (no adversary) is exactly the unprojected stage."""
+    from ninjadesc.training.stages import joint_resume_metadata
+
+    cfg = data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 2,
+                                   "joint_stage.utility_projection": True})
+    assert joint_resume_metadata(cfg)["utility_projection"] is True
+    assert "utility_projection" not in joint_resume_metadata(data.cfg)
+
+    def run(c, lam, folder):
+        torch.manual_seed(0)
+        ninja = NinjaNet.from_conf(c.ninja)
+        phi = build_inversion("unet", 128, c.inversion.widths)
+        r = stage_joint(ninja, phi, lam, data.pairs, data.val_pairs, data.train, data.val, c, tmp_path / folder,
+                        DistInfo(), recon=data.recon)
+        return r, _params(ninja)
+
+    r, _ = run(cfg, 1.0, "projected")
+    row = r["history"][0]
+    assert -1 <= row["train_cos_adv_util"] <= 1 and row["train_adv_to_util"] > 0
+    assert 0 <= row["train_projected"] <= 1
+    r0, w0 = run(cfg, 0.0, "lam0_projected")
+    _, w0_plain = run(data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 2}), 0.0,
+                      "lam0_plain")
+    assert _same(w0, w0_plain) and "train_cos_adv_util" not in r0["history"][0]

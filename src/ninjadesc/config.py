@@ -162,6 +162,10 @@ class JointStageConf:
     # (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP): L_util − λ·(L_recon + μ·L_inv).
     # Relative to λ, so λ stays the one privacy knob; 0: no Ψ
     inverse_ratio: float = 0.0
+    # project the adversaries' part of Θ's gradient off the direction that raises L_util whenever
+    # the two conflict (their dot product is negative), so that at first order the privacy push
+    # never costs matching and λ scales only the part of it that does not; off: the plain sum
+    utility_projection: bool = False
     # which epoch's Θ is kept: ``last`` (consistent with the objective; the paper's FPR95 rule can
     # keep an early, less private epoch) or ``fpr95`` (the paper's rule, for reproductions)
     select: str = "last"

@@ -15,6 +15,8 @@
    privacy knob and λ = 0 has no adversary at all — and (iii) a Ψ-step minimises ``L_inv`` on the
    Φ-step's keypoints with Θ′ detached. Ψ starts as the attack does: fitted to the Θ that
    stage 3 starts from, on every training keypoint (``attack.inverse_mlp_steps`` steps).
+   With ``joint_stage.utility_projection`` the adversaries' share of the Θ-step's gradient is
+   projected off L_util's wherever the two conflict (:func:`project_off_utility`).
    Adam optimisers, one per network. The last epoch is kept (``joint_stage.select=last``;
    ``fpr95`` is the paper's rule, which ignores privacy); every epoch logs both validation curves —
    FPR95 and the co-trained adversary's SSIM, with L_util and L_recon (and Ψ's error) — so the
@@ -24,6 +26,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from pathlib import Path
 from typing import Any
@@ -206,11 +209,12 @@ def _sparse_maps(enc: torch.Tensor, batch: dict[str, torch.Tensor], size: int) -
 def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.optim.Optimizer, lam: float,
                a: torch.Tensor, p: torch.Tensor, batch: dict[str, torch.Tensor], recon: ReconstructionLoss,
                size: int, amp: torch.dtype | None = None, psi: nn.Module | None = None,
-               mu: float = 0.0, terms: UtilityTerms | None = None) -> dict[str, float]:
+               mu: float = 0.0, terms: UtilityTerms | None = None, project: bool = False) -> dict[str, float]:
     """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ) − μ·L_inv(batch; Θ, Ψ)``
     with Φ and Ψ frozen. ``lam`` and ``mu`` are the two terms' own weights (:func:`stage_joint`
     passes μ = λ · ``joint_stage.inverse_ratio``); ``terms`` are L_util's settings
-    (:func:`utility_terms`, the same as in stage 1).
+    (:func:`utility_terms`, the same as in stage 1). With ``project`` the adversarial terms'
+    gradient is projected off L_util's where they conflict (:func:`project_off_utility`).
 
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);
     Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves the adversaries' weights'
@@ -222,10 +226,15 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
     phi.eval()
     out = {"recon_theta": 0.0, "inverse_theta": 0.0}
     loss = torch.zeros((), device=dev)
-    if lam != 0 or mu != 0:
-        # Θ in full precision, as in stage 1; only Φ and the loss under autocast
+    adversarial = lam != 0 or mu != 0
+    project = project and adversarial
+    ddp = isinstance(theta, nn.parallel.DistributedDataParallel)
+    if adversarial:
+        # Θ in full precision, as in stage 1; only Φ and the loss under autocast. The projection
+        # takes two gradients instead of one backward, so DDP must not sync them itself
         x = batch["desc"][batch["valid"]]
-        za, zp, enc = theta(a, p, x)
+        with theta.no_sync() if project and ddp else contextlib.nullcontext():
+            za, zp, enc = theta(a, p, x)
         if lam != 0:
             with autocast(dev, amp):
                 r, _ = recon(apply_inversion(phi, _sparse_maps(enc, batch, size)), batch["image"])
@@ -239,12 +248,51 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
     else:
         za, zp = theta(a, p)
     util, _ = utility_loss(za, zp, a, p, terms)
-    loss = util + loss
     opt.zero_grad(set_to_none=True)
-    loss.backward(inputs=list(ninja.parameters()))
+    params = list(ninja.parameters())
+    if project:
+        g_util, g_adv = _flat_grad(util, params, retain=True), _flat_grad(loss, params)
+        if ddp:  # the mean over ranks, as DDP's own all-reduce gives it, before the projection
+            both = torch.cat([g_util, g_adv])
+            torch.distributed.all_reduce(both)
+            g_util, g_adv = (both / torch.distributed.get_world_size()).split(g_util.numel())
+        g_adv, diag = project_off_utility(g_util, g_adv)
+        _set_grad(params, g_util + g_adv)
+        out.update(diag)
+    else:
+        (util + loss).backward(inputs=params)
     opt.step()
     out["util"] = float(util.detach())
     return out
+
+
+def _flat_grad(loss: torch.Tensor, params: list[nn.Parameter], retain: bool = False) -> torch.Tensor:
+    """∂loss/∂params as one flat vector (zeros for parameters the loss does not reach)."""
+    grads = torch.autograd.grad(loss, params, retain_graph=retain, allow_unused=True)
+    return torch.cat([(g if g is not None else torch.zeros_like(q)).reshape(-1) for g, q in zip(grads, params)])
+
+
+def _set_grad(params: list[nn.Parameter], flat: torch.Tensor) -> None:
+    for q, g in zip(params, flat.split([q.numel() for q in params])):
+        q.grad = g.view_as(q).clone()
+
+
+def project_off_utility(g_util: torch.Tensor, g_adv: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """The adversarial gradient ``g_adv`` (of ``−λ·L_recon − μ·L_inv``) with its component along
+    L_util's gradient ``g_util`` removed when the two conflict (``g_util · g_adv < 0``: a step down
+    ``g_adv`` would raise L_util), else unchanged; both flat (P,). After the projection
+    ``g_util · g_adv = 0``, so the adversaries move Θ only along directions that leave L_util
+    unchanged at first order (for a plain gradient step; Adam's per-parameter scaling bends it).
+
+    Also returns the step's diagnostics: ``cos_adv_util``, the cosine of the two gradients before the
+    projection, ``adv_to_util``, the ratio of their norms, and ``projected`` (1.0 or 0.0)."""
+    dot = torch.dot(g_util, g_adv)
+    nu, na = g_util.norm(), g_adv.norm()
+    diag = {"cos_adv_util": float(dot / (nu * na).clamp_min(1e-30)), "adv_to_util": float(na / nu.clamp_min(1e-30)),
+            "projected": float(dot < 0)}
+    if dot < 0 and nu > 0:
+        g_adv = g_adv - (dot / nu.square()) * g_util
+    return g_adv, diag
 
 
 def encode_valid(ninja: NinjaNet, batch: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -302,6 +350,9 @@ def reset_adversary(phi: nn.Module, opt: torch.optim.Optimizer, cfg: Config, see
     opt.state.clear()
 
 
+# the per-step diagnostics of the projected Θ-step, averaged into each epoch's log
+PROJECTION_LOG = ("cos_adv_util", "adv_to_util", "projected")
+
 # the joint-stage settings a checkpoint must share to be resumed
 JOINT_RESUME_KEYS = ("lr", "lr_sift", "lr_phi", "steps_per_epoch", "patch_batch", "image_batch", "phi_steps",
                      "phi_reset_every", "phi_warmup", "select", "inverse_ratio")
@@ -310,7 +361,8 @@ JOINT_RESUME_KEYS = ("lr", "lr_sift", "lr_phi", "steps_per_epoch", "patch_batch"
 def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
     """The settings a stage-3 checkpoint must share with the config that resumes it: the joint
     stage's :data:`JOINT_RESUME_KEYS`, and L_util's settings where they differ from the paper's
-    (only then, so that checkpoints from before those options still resume)."""
+    (only then, so that checkpoints from before those options still resume), and the utility
+    projection where it is on (likewise)."""
     jc, terms = cfg.joint_stage, utility_terms(cfg)
     joint = {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}
     if terms.margin != 1.0:
@@ -320,6 +372,8 @@ def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
     if terms.keep_neighbours:
         joint["keep_neighbours"] = terms.keep_neighbours
         joint["neighbour_temperature"] = terms.temperature
+    if jc.utility_projection:
+        joint["utility_projection"] = True
     return joint
 
 
@@ -347,6 +401,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         raise NinjaError(f"joint_stage.inverse_ratio must be 0 (off) or positive, got {jc.inverse_ratio}")
     mu = inverse_weight(cfg, lam)  # none without λ, so λ = 0 trains no Ψ
     terms = utility_terms(cfg)
+    project = bool(jc.utility_projection)
     models, optimizers = {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi}
     psi = opt_psi = None
     if mu:
@@ -380,7 +435,10 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
-                           batches[0], recon, size, amp, psi, mu, terms=terms)
+                           batches[0], recon, size, amp, psi, mu, terms=terms, project=project)
+            for key in PROJECTION_LOG:
+                if key in t:
+                    tot[key] = tot.get(key, 0.0) + t[key]
             r = sum(phi_step(ninja, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
             if psi is not None:
                 tot["inverse_theta"] += t["inverse_theta"]
