@@ -564,6 +564,9 @@ def test_project_off_utility_by_hand():
     assert diag["cos_adv_util"] == pytest.approx(-1 / 2**0.5) and diag["adv_to_util"] == pytest.approx(2**0.5 / 2)
     kept, diag = project_off_utility(g_util, torch.tensor([1.0, 1.0, 3.0]))
     assert torch.equal(kept, torch.tensor([1.0, 1.0, 3.0])) and diag["projected"] == 0.0
+    # inactive (a step whose L_util is below the floor): a conflict is left as it is
+    kept, diag = project_off_utility(g_util, torch.tensor([-1.0, 1.0, 0.0]), active=False)
+    assert torch.equal(kept, torch.tensor([-1.0, 1.0, 0.0])) and diag["projected"] == 0.0
 
 
 def test_projected_theta_step_leaves_utility_alone_at_first_order(data):
@@ -610,6 +613,12 @@ def test_projected_theta_step_leaves_utility_alone_at_first_order(data):
         assert np.allclose(got, want, atol=1e-5 * np.abs(want).max())
         if dot < 0:
             assert abs(g_u @ got) < 1e-4 * np.linalg.norm(g_u) * np.linalg.norm(got)
+            # above the step's L_util a floor turns the projection off: the plain step again
+            n = copy.deepcopy(ninja)
+            out = theta_step(n, MultiForward(n), phi, torch.optim.SGD(n.parameters(), lr=1.0), lam, a, p, batch,
+                             recon, cfg.images.size, project=True, floor=out["util"] + 1.0)
+            assert out["projected"] == 0.0
+            assert np.allclose(grad(n), steps[False], atol=1e-5 * np.abs(steps[False]).max())
         seen.add(dot < 0)
     assert seen == {True, False}
 
@@ -622,7 +631,8 @@ def test_joint_stage_with_utility_projection_logs_and_records_it(data, tmp_path)
 
     cfg = data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 2,
                                    "joint_stage.utility_projection": True})
-    assert joint_resume_metadata(cfg)["utility_projection"] is True
+    meta = joint_resume_metadata(cfg)
+    assert meta["utility_projection"] is True and meta["projection_floor"] == 0.0
     assert "utility_projection" not in joint_resume_metadata(data.cfg)
 
     def run(c, lam, folder):
@@ -641,3 +651,7 @@ def test_joint_stage_with_utility_projection_logs_and_records_it(data, tmp_path)
     _, w0_plain = run(data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 2}), 0.0,
                       "lam0_plain")
     assert _same(w0, w0_plain) and "train_cos_adv_util" not in r0["history"][0]
+    from ninjadesc.utils import NinjaError
+
+    with pytest.raises(NinjaError, match="projection_floor"):
+        run(cfg.with_overrides({"joint_stage.projection_floor": -1.0}), 1.0, "bad")

@@ -166,6 +166,9 @@ class JointStageConf:
     # the two conflict (their dot product is negative), so that at first order the privacy push
     # never costs matching and λ scales only the part of it that does not; off: the plain sum
     utility_projection: bool = False
+    # ... and only on the Θ-steps whose L_util is above this (0: on every step): below it the plain
+    # sum, so Θ may spend matching down to this level of L_util and is held there
+    projection_floor: float = 0.0
     # which epoch's Θ is kept: ``last`` (consistent with the objective; the paper's FPR95 rule can
     # keep an early, less private epoch) or ``fpr95`` (the paper's rule, for reproductions)
     select: str = "last"

@@ -16,7 +16,9 @@
    Φ-step's keypoints with Θ′ detached. Ψ starts as the attack does: fitted to the Θ that
    stage 3 starts from, on every training keypoint (``attack.inverse_mlp_steps`` steps).
    With ``joint_stage.utility_projection`` the adversaries' share of the Θ-step's gradient is
-   projected off L_util's wherever the two conflict (:func:`project_off_utility`).
+   projected off L_util's wherever the two conflict (:func:`project_off_utility`) — on every step,
+   or with ``joint_stage.projection_floor`` only on steps whose L_util is above it, so that Θ may
+   spend matching down to that level and no further.
    Adam optimisers, one per network. The last epoch is kept (``joint_stage.select=last``;
    ``fpr95`` is the paper's rule, which ignores privacy); every epoch logs both validation curves —
    FPR95 and the co-trained adversary's SSIM, with L_util and L_recon (and Ψ's error) — so the
@@ -209,12 +211,14 @@ def _sparse_maps(enc: torch.Tensor, batch: dict[str, torch.Tensor], size: int) -
 def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.optim.Optimizer, lam: float,
                a: torch.Tensor, p: torch.Tensor, batch: dict[str, torch.Tensor], recon: ReconstructionLoss,
                size: int, amp: torch.dtype | None = None, psi: nn.Module | None = None,
-               mu: float = 0.0, terms: UtilityTerms | None = None, project: bool = False) -> dict[str, float]:
+               mu: float = 0.0, terms: UtilityTerms | None = None, project: bool = False,
+               floor: float = 0.0) -> dict[str, float]:
     """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ) − μ·L_inv(batch; Θ, Ψ)``
     with Φ and Ψ frozen. ``lam`` and ``mu`` are the two terms' own weights (:func:`stage_joint`
     passes μ = λ · ``joint_stage.inverse_ratio``); ``terms`` are L_util's settings
     (:func:`utility_terms`, the same as in stage 1). With ``project`` the adversarial terms'
-    gradient is projected off L_util's where they conflict (:func:`project_off_utility`).
+    gradient is projected off L_util's where they conflict (:func:`project_off_utility`), on the
+    steps whose L_util is above ``floor`` (0: on every step).
 
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);
     Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves the adversaries' weights'
@@ -252,11 +256,12 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
     params = list(ninja.parameters())
     if project:
         g_util, g_adv = _flat_grad(util, params, retain=True), _flat_grad(loss, params)
+        u = util.detach().reshape(1)
         if ddp:  # the mean over ranks, as DDP's own all-reduce gives it, before the projection
-            both = torch.cat([g_util, g_adv])
+            both = torch.cat([g_util, g_adv, u])
             torch.distributed.all_reduce(both)
-            g_util, g_adv = (both / torch.distributed.get_world_size()).split(g_util.numel())
-        g_adv, diag = project_off_utility(g_util, g_adv)
+            g_util, g_adv, u = (both / torch.distributed.get_world_size()).split([g_util.numel()] * 2 + [1])
+        g_adv, diag = project_off_utility(g_util, g_adv, active=bool(u > floor))
         _set_grad(params, g_util + g_adv)
         out.update(diag)
     else:
@@ -277,20 +282,22 @@ def _set_grad(params: list[nn.Parameter], flat: torch.Tensor) -> None:
         q.grad = g.view_as(q).clone()
 
 
-def project_off_utility(g_util: torch.Tensor, g_adv: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+def project_off_utility(g_util: torch.Tensor, g_adv: torch.Tensor,
+                        active: bool = True) -> tuple[torch.Tensor, dict[str, float]]:
     """The adversarial gradient ``g_adv`` (of ``−λ·L_recon − μ·L_inv``) with its component along
     L_util's gradient ``g_util`` removed when the two conflict (``g_util · g_adv < 0``: a step down
-    ``g_adv`` would raise L_util), else unchanged; both flat (P,). After the projection
-    ``g_util · g_adv = 0``, so the adversaries move Θ only along directions that leave L_util
-    unchanged at first order (for a plain gradient step; Adam's per-parameter scaling bends it).
+    ``g_adv`` would raise L_util) and ``active``, else unchanged; both flat (P,). After the
+    projection ``g_util · g_adv = 0``, so the adversaries move Θ only along directions that leave
+    L_util unchanged at first order (for a plain gradient step; Adam's per-parameter scaling bends it).
 
     Also returns the step's diagnostics: ``cos_adv_util``, the cosine of the two gradients before the
     projection, ``adv_to_util``, the ratio of their norms, and ``projected`` (1.0 or 0.0)."""
     dot = torch.dot(g_util, g_adv)
     nu, na = g_util.norm(), g_adv.norm()
+    conflict = bool(dot < 0) and active
     diag = {"cos_adv_util": float(dot / (nu * na).clamp_min(1e-30)), "adv_to_util": float(na / nu.clamp_min(1e-30)),
-            "projected": float(dot < 0)}
-    if dot < 0 and nu > 0:
+            "projected": float(conflict)}
+    if conflict and nu > 0:
         g_adv = g_adv - (dot / nu.square()) * g_util
     return g_adv, diag
 
@@ -374,6 +381,7 @@ def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
         joint["neighbour_temperature"] = terms.temperature
     if jc.utility_projection:
         joint["utility_projection"] = True
+        joint["projection_floor"] = jc.projection_floor
     return joint
 
 
@@ -402,6 +410,9 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     mu = inverse_weight(cfg, lam)  # none without λ, so λ = 0 trains no Ψ
     terms = utility_terms(cfg)
     project = bool(jc.utility_projection)
+    if jc.projection_floor < 0:
+        raise NinjaError(f"joint_stage.projection_floor must be 0 (project every step) or a positive L_util, "
+                         f"got {jc.projection_floor}")
     models, optimizers = {"ninjanet": ninja, "phi": phi}, {"ninjanet": opt_theta, "phi": opt_phi}
     psi = opt_psi = None
     if mu:
@@ -435,7 +446,8 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
-                           batches[0], recon, size, amp, psi, mu, terms=terms, project=project)
+                           batches[0], recon, size, amp, psi, mu, terms=terms, project=project,
+                           floor=jc.projection_floor)
             for key in PROJECTION_LOG:
                 if key in t:
                     tot[key] = tot.get(key, 0.0) + t[key]
