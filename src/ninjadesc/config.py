@@ -349,6 +349,12 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         # to 76 % against a 4,000-step one and from 22 to 30 % against the learned inverse, at the same
         # MMA@3; the price is at the patch level (validation FPR95 0.93 instead of 0.59) and Ψ's steps
         "joint_stage.inverse_ratio": 0.3,
+        # the utility projection above L_util 0.5: Θ spends matching down to that level and is held
+        # there. On validation it closes 72 % [68, 76] of the raw→floor gap instead of 87 % [83, 90]
+        # (still above the 70 % goal) at 92.2 % of raw MMA@3 instead of 90.7 %; in every Θ-step the
+        # adversaries' gradient pointed mostly against L_util's (docs/frontier.md, §2's last rows)
+        "joint_stage.utility_projection": True,
+        "joint_stage.projection_floor": 0.5,
         "attack.widths": [16, 32, 64, 128, 128],
         "attack.lr": 1e-3,
         # 2,000 steps with a cosine decay: raw SIFT's attacker is within ~0.01 validation SSIM of a
