@@ -585,13 +585,13 @@ def test_projected_theta_step_leaves_utility_alone_at_first_order(data):
     a, p = data.pairs.a[:64], data.pairs.p[:64]
     recon = ReconstructionLoss(None)
 
-    def grad(n):  # the gradient the step applied (it stays on the parameters after opt.step())
+    def grad(n):  # the parameters' gradient (a step's stays on them after opt.step())
         return torch.cat([q.grad.reshape(-1) for q in n.parameters()]).double().numpy()
 
     n_u = copy.deepcopy(ninja).train()
     za, zp, _ = MultiForward(n_u)(a, p, batch["desc"][batch["valid"]])
     utility_loss(za, zp, a, p)[0].backward()
-    g_u = torch.cat([q.grad.reshape(-1) for q in n_u.parameters()]).double().numpy()
+    g_u = grad(n_u)
 
     seen = set()
     # an untrained Φ hardly depends on the descriptors: a λ this large makes the adversarial gradient
