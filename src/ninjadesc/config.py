@@ -351,8 +351,9 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "joint_stage.inverse_ratio": 0.3,
         # the utility projection above L_util 0.5: Θ spends matching down to that level and is held
         # there. On validation it closes 72 % [68, 76] of the raw→floor gap instead of 87 % [83, 90]
-        # (still above the 70 % goal) at 92.2 % of raw MMA@3 instead of 90.7 %; in every Θ-step the
-        # adversaries' gradient pointed mostly against L_util's (docs/frontier.md, §2's last rows)
+        # (still above the 70 % goal) at 92.2 % of raw MMA@3 instead of 90.7 %; in the late epochs the
+        # adversaries' gradient pointed mostly against L_util's (mean cosine −0.8 to −0.9;
+        # docs/frontier.md, §2's last rows)
         "joint_stage.utility_projection": True,
         "joint_stage.projection_floor": 0.5,
         "attack.widths": [16, 32, 64, 128, 128],
