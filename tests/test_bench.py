@@ -136,3 +136,66 @@ def test_default_lams_follow_the_preset_and_bad_lams_are_refused(tmp_path):
         r = CliRunner().invoke(cli, ["bench", "--images", str(tmp_path), "--sequences", str(tmp_path),
                                      "--lams", bad, "--out", str(tmp_path / "out")])
         assert r.exit_code == 2 and "--lams" in r.output, r.output
+
+
+def _numbers(out):
+    """Every figure of a bench's rows (per-image SSIMs included), without the timings."""
+    res = json.loads((out / "results.json").read_text())
+    rows = res["bases"]["sift"]["rows"]
+    for row in rows.values():
+        row.pop("wall_s"), row.pop("train_wall_s", None)
+        for a in (row.get("attacks") or {}).values():
+            a.pop("wall_s")
+    return rows
+
+
+def test_bench_jobs_side_by_side_give_the_same_numbers(photo_sets, sequences, tmp_path):
+    """--jobs 2 computes the cells in two one-thread processes: the same results, to the bit, as
+    one process with one thread, since every cell seeds itself and none reads another's state (two
+    joint stages: one process trains both from stages 1–2 in memory, the jobs load them from disk)."""
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--bases", "sift",
+            "--lams", "0,1,2.0", "--seeds", "0,1", "--preset", "tiny", "--set", "joint_stage.lam=2.0",
+            "--attacks", "direct,inverse-mlp", "--set", "runtime.threads=1"]
+    r = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "one")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, [*args, "--jobs", "2", "--out", str(tmp_path / "two")])
+    assert r.exit_code == 0, r.output
+    assert _numbers(tmp_path / "one") == _numbers(tmp_path / "two")
+    res = json.loads((tmp_path / "two" / "results.json").read_text())
+    assert res["jobs"] == 2 and "with 2 job(s)" in (tmp_path / "two" / "report.md").read_text()
+    assert Config.load(tmp_path / "two" / "sift" / "lam_2" / "attack" / "config.yaml").runtime.threads == 1
+    r = CliRunner().invoke(cli, [*args, "--jobs", "2", "--out", str(tmp_path / "two")])
+    assert r.exit_code == 0 and "nothing recomputed" in r.output
+
+
+def test_task_plans_are_checked_and_a_failed_cell_is_named(tmp_path):
+    from ninjadesc.jobs import Task, check_plan, run_tasks
+    from ninjadesc.utils import NinjaError
+
+    with pytest.raises(NinjaError, match="unknown task"):
+        check_plan([Task("a", "m", deps=("b",))])
+    with pytest.raises(NinjaError, match="cycle"):
+        check_plan([Task("a", "m", deps=("b",)), Task("b", "m", deps=("a",))])
+    with pytest.raises(NinjaError, match="duplicate"):
+        check_plan([Task("a", "m"), Task("a", "m")])
+    # a cell refused with a NinjaError is named; an unexpected error keeps its own type
+    with pytest.raises(NinjaError, match="cells: b failed: no photos"):
+        run_tasks([Task("a", "ok"), Task("b", "refuse", deps=("a",))], _Worker(), 2, 1)
+    with pytest.raises(AttributeError):
+        run_tasks([Task("a", "no_such_method")], _Worker(), 1, 1)
+    assert run_tasks([Task("a", "ok"), Task("b", "ok", deps=("a",))], _Worker(), 2, 1) is True
+
+
+class _Worker:
+    """What a bench is to its jobs: methods that do (or refuse) work and a did_work flag."""
+
+    did_work = False
+
+    def ok(self):
+        self.did_work = True
+
+    def refuse(self):
+        from ninjadesc.utils import NinjaError
+
+        raise NinjaError("no photos")

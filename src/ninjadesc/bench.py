@@ -30,6 +30,11 @@ other cell has one attacker (the config's seed). Per-image SSIMs are averaged ov
 in DIR, with the rate at which a face detector finds the original's face in the reconstructions
 (:mod:`ninjadesc.evaluation.faces`), and draws ``faces.png``.
 
+``--jobs N`` computes the training, attack and utility cells side by side in N processes
+(:mod:`ninjadesc.jobs`; stages 1–2 first, then the joint stages and the attacks that wait on them),
+the CPU cores shared out between them; each cell gives the numbers it gives alone with that many
+threads. Then every cell is read back as in a one-process bench.
+
 Then ``results.json``, ``tradeoff.png``, ``reconstructions.png``, ``report.md`` and ``report.html``.
 """
 
@@ -53,6 +58,7 @@ from ninjadesc.evaluation.attack import load_attack, run_attack
 from ninjadesc.evaluation.spec import resolve
 from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean
 from ninjadesc.evaluation.utility import UtilityData, evaluate_utility
+from ninjadesc.jobs import Task
 from ninjadesc.training.train import (STAGES12_RESUME_SECTIONS, STAGES12_SECTIONS, prepare, stages_12_mismatch,
                                       train_stage_3, train_stages_12)
 from ninjadesc.utils import NinjaError, environment, read_json, write_json
@@ -82,10 +88,11 @@ class Bench:
                  weights: dict[str, str], lams: list[float], out: Path, d: DistInfo,
                  cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False,
                  seeds: list[int] | None = None, sfm_dir: str | Path | None = None,
-                 attacks: list[str] | None = None, faces: ImageSet | None = None):
+                 attacks: list[str] | None = None, faces: ImageSet | None = None, jobs: int = 1):
         self.cfg, self.images = cfg, images
         self.sequences = [Path(sequences)] if isinstance(sequences, (str, Path)) else [Path(p) for p in sequences]
-        self.bases, self.weights, self.lams = bases, weights, lams
+        # repeats dropped: each base and λ is one set of cells
+        self.bases, self.weights, self.lams = list(dict.fromkeys(bases)), weights, list(dict.fromkeys(lams))
         self.out, self.d, self.cache_dir, self.command, self.skip_bad = Path(out), d, cache_dir, command, skip_bad
         self.did_work = False
         self.sfm_scenes = sfm_scenes(sfm_dir) if sfm_dir is not None else []
@@ -95,6 +102,11 @@ class Bench:
         if unknown:
             raise NinjaError(f"unknown attack {unknown[0]!r}; choose from {', '.join(ATTACKS)}")
         self._utility_data: UtilityData | None = None
+        if jobs < 1:
+            raise NinjaError(f"--jobs must be at least 1, got {jobs}")
+        if jobs > 1 and d.enabled:
+            raise NinjaError("--jobs runs cells side by side on one machine; under torchrun use --jobs 1")
+        self.jobs = jobs
         base_seed = cfg.runtime.seed
         self.seeds = list(dict.fromkeys([base_seed, *(seeds or [])]))  # the config's seed first, no repeats
         if len(self.seeds) > 1 and cfg.joint_stage.lam not in lams:
@@ -237,18 +249,13 @@ class Bench:
     def base_cfg(self, base: str) -> Config:
         return self.cfg.with_overrides({"base": base, "base_weights": self.weights.get(base)})
 
-    def train_lams(self, base: str) -> dict[float, dict[str, Any]]:
-        """Stages 1–2 once, then stage 3 for every λ missing (all from the same stage-2 state)."""
+    def stages12(self, base: str):
+        """``(data, Θ, Φ, results)`` of the base's stages 1–2 (``OUT/<base>/stages12``): trained now, or
+        reused when finished with the same settings."""
         cfg = self.base_cfg(base)
-        root = self.out / base
-        todo = [lam for lam in self.lams
-                if not _reusable(root / lam_name(lam), "metrics.json", lam_config(cfg, lam), LAM_SECTIONS)]
-        results = {lam: read_json(root / lam_name(lam) / "metrics.json") for lam in self.lams if lam not in todo}
-        if not todo:
-            return results
         self.did_work = True
         data = prepare(cfg, self.images["train"], self.images["val"], self.d, self.cache_dir, self.skip_bad)
-        s12 = root / "stages12"
+        s12 = self.out / base / "stages12"
         done = s12 / "stages12.json"
         r12 = read_json(done) if done.is_file() else None
         # why these stages 1–2 cannot be reused: finished with other settings, or interrupted with them
@@ -270,6 +277,26 @@ class Bench:
             r12["protocol"] = PROTOCOL_VERSION
             if self.d.is_main:
                 write_json(s12 / "stages12.json", r12)
+        return data, theta0, phi0, r12
+
+    def lams_to_train(self, base: str, lams: list[float] | None = None) -> list[float]:
+        """The λs (of ``lams``, default all) whose run is missing or stale."""
+        cfg, root = self.base_cfg(base), self.out / base
+        return [lam for lam in (self.lams if lams is None else lams)
+                if not _reusable(root / lam_name(lam), "metrics.json", lam_config(cfg, lam), LAM_SECTIONS)]
+
+    def train_lams(self, base: str, lams: list[float] | None = None) -> dict[float, dict[str, Any]]:
+        """Stages 1–2 once, then stage 3 for every λ (of ``lams``, default all) missing, all from the
+        same stage-2 state."""
+        cfg = self.base_cfg(base)
+        root = self.out / base
+        lams = self.lams if lams is None else lams
+        todo = self.lams_to_train(base, lams)
+        results = {lam: read_json(root / lam_name(lam) / "metrics.json") for lam in lams if lam not in todo}
+        if not todo:
+            return results
+        data, theta0, phi0, r12 = self.stages12(base)
+        s12 = root / "stages12"
         for lam in todo:
             t0 = time.perf_counter()
             run = root / lam_name(lam)
@@ -293,12 +320,99 @@ class Bench:
             results[lam] = m
         return results
 
+    # ------------------------------------------------------------------ cells side by side (--jobs)
+    def row_cell(self, base: str, row: str | float) -> tuple[str, Path]:
+        """``(descriptor spec, cell folder)`` of a row: ``raw``, ``kponly`` or a λ."""
+        root = self.out / base
+        if row in ("raw", "kponly"):
+            return f"{row}:{base}", root / str(row)
+        return str(root / lam_name(float(row))), root / lam_name(float(row))
+
+    def floor_of(self, base: str, kponly: list[dict[str, Any]] | None = None) -> float:
+        """The base's floor SSIM: the higher of keypoints only (mean over its seeds) and the mean image."""
+        kp = kponly or [read_json(self.out / base / "kponly" / attack_folder(s, self.seeds[0]) / "metrics.json")
+                        for s in self.seeds]
+        mean = read_json(self.out / "mean-image" / "attack" / "metrics.json")
+        return max(float(np.mean([a["ssim"] for a in kp])), mean["ssim"])
+
+    def cell(self, kind: str, base: str, row: str | float | None = None, seed: int | None = None,
+             name: str = "direct") -> None:
+        """One cell of :meth:`plan` (the sequential :meth:`run` computes the same cells in the same folders)."""
+        w = self.weights.get(base)
+        if kind == "stages12":
+            self.stages12(base)
+        elif kind == "train":
+            self.train_lams(base, [float(row)])
+        elif kind == "utility":
+            spec, cell = self.row_cell(base, row)
+            self.utility(spec, w, cell / "utility")
+        elif kind == "attack":
+            spec, cell = self.row_cell(base, row)
+            floor = None if row in ("raw", "kponly") else self.floor_of(base)
+            if name == "direct":
+                self.attack(spec, w, cell / attack_folder(seed, self.seeds[0]), floor, seed)
+            else:
+                raw_direct = self.out / base / "raw" / attack_folder(self.seeds[0], self.seeds[0])
+                self.attack(spec, w, cell / f"attack_{name}", floor, None, name, raw_direct)
+        else:
+            raise NinjaError(f"unknown bench cell kind {kind!r}")
+
+    def plan(self) -> list[Task]:
+        """Every training, attack and utility cell of the sweep as tasks with their dependencies
+        (the mean image, SfM and faces stay in :meth:`run`). Priorities put the longest chain first:
+        stages 1–2, then the joint stages, then the attacks waiting on them, then the rest."""
+        head_lam, tasks = self.cfg.joint_stage.lam, []
+        extra = [n for n in self.attack_names if n != "direct"]
+        for base in self.bases:
+            def key(*parts) -> str:
+                return "/".join([base, *map(str, parts)])
+
+            raw_direct = key("raw", attack_folder(self.seeds[0], self.seeds[0]))
+            kponly = tuple(key("kponly", attack_folder(s, self.seeds[0])) for s in self.seeds)
+            train_todo = self.lams_to_train(base)
+            if train_todo:
+                tasks.append(Task(key("stages12"), "cell", ("stages12", base), priority=0))
+            for row in ("raw", "kponly"):
+                for s in self.seeds:
+                    tasks.append(Task(key(row, attack_folder(s, self.seeds[0])), "cell", ("attack", base, row, s),
+                                      priority=3))
+            tasks.append(Task(key("raw", "utility"), "cell", ("utility", base, "raw"), priority=4))
+            tasks += [Task(key("raw", f"attack_{n}"), "cell", ("attack", base, "raw", None, n), priority=5)
+                      for n in extra if not ATTACKS[n].get("needs_run")]
+            for lam in self.lams:
+                run = lam_name(lam)
+                trained = ()
+                if lam in train_todo:
+                    tasks.append(Task(key(run), "cell", ("train", base, lam), (key("stages12"),), 1))
+                    trained = (key(run),)
+                for s in (self.seeds if lam == head_lam else self.seeds[:1]):
+                    tasks.append(Task(key(run, attack_folder(s, self.seeds[0])), "cell", ("attack", base, lam, s),
+                                      trained + kponly, 2))
+                tasks.append(Task(key(run, "utility"), "cell", ("utility", base, lam), trained, 4))
+                tasks += [Task(key(run, f"attack_{n}"), "cell", ("attack", base, lam, None, n),
+                               trained + kponly + (raw_direct,), 5) for n in extra]
+        return tasks
+
+    def run_parallel(self) -> bool:
+        """Compute the cells of :meth:`plan` on ``jobs`` processes, each with the cores shared out
+        (``runtime.threads``, when set, per job). Returns whether any cell did work."""
+        from ninjadesc.jobs import cpu_cores, run_tasks
+
+        threads = self.cfg.runtime.threads or max(1, cpu_cores() // self.jobs)
+        worker = copy.copy(self)
+        worker.jobs, worker._utility_data = 1, None
+        worker.cfg = self.cfg.with_overrides({"runtime.threads": threads})
+        log.info("bench: %d jobs side by side, %d thread(s) each", self.jobs, threads)
+        return run_tasks(self.plan(), worker, self.jobs, threads, desc="bench cells")
+
     # ------------------------------------------------------------------ the sweep
     def run(self) -> dict[str, Any]:
         t0 = time.perf_counter()
         self.out.mkdir(parents=True, exist_ok=True)
         mean_folder = self.out / "mean-image" / "attack"
-        mean = self.attack("mean-image", None, mean_folder)
+        self.attack("mean-image", None, mean_folder)
+        if self.jobs > 1:  # the cells first, side by side; the pass below then only reads them back
+            self.did_work |= self.run_parallel()
         head_lam = self.cfg.joint_stage.lam
         per_base: dict[str, Any] = {}
         for base in self.bases:
@@ -307,7 +421,7 @@ class Bench:
             self.attacks(f"raw:{base}", w, root / "raw", self.seeds)
             raw_u = self.utility(f"raw:{base}", w, root / "raw" / "utility")
             kp = self.attacks(f"kponly:{base}", w, root / "kponly", self.seeds)
-            floor = max(float(np.mean([a["ssim"] for a in kp])), mean["ssim"])
+            floor = self.floor_of(base, kp)
             train = self.train_lams(base)
             cells = {"raw": root / "raw", "kponly": root / "kponly", **{lam: root / lam_name(lam) for lam in self.lams}}
             seeds_of = {key: self.seeds if key in ("raw", "kponly", head_lam) else self.seeds[:1] for key in cells}
@@ -347,6 +461,7 @@ class Bench:
             results["faces"], *face_figure = self.faces()
             results["faces_images"] = len(self.face_images)
         results["wall_s_this_call"] = time.perf_counter() - t0
+        results["jobs"] = self.jobs
         if self.d.is_main:
             if face_figure is not None:
                 from ninjadesc.report.figures import image_grid

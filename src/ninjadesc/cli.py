@@ -400,10 +400,13 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
                    "per λ goes into the results")
 @click.option("--faces", "faces_dir", default=None, type=click.Path(file_okay=False),
               help="face photos: every row's attacker scored on them, with face-detection rates and faces.png")
+@click.option("--jobs", default=1, show_default=True, type=click.IntRange(min=1),
+              help="cells computed side by side in this many processes, the CPU cores shared out between them "
+                   "(runtime.threads each, when set); on a 2-core CPU 2 finishes sooner than 1")
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @config_options()
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
-          seeds, sfm_dir, attacks, faces_dir, out, cache, cfg: Config) -> None:
+          seeds, sfm_dir, attacks, faces_dir, jobs, out, cache, cfg: Config) -> None:
     """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
     from ninjadesc.bench import Bench, default_lams
 
@@ -426,7 +429,7 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
     seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
               skip_bad_images, seed_list, sfm_dir, [a.strip() for a in attacks.split(",") if a.strip()],
-              _image_set(faces_dir) if faces_dir else None)
+              _image_set(faces_dir) if faces_dir else None, jobs)
     b.run()
     if d.is_main:
         click.echo((Path(out) / "report.md").read_text().split("## Trade-off")[0])

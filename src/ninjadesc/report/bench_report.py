@@ -238,7 +238,9 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
     head = (f"Preset `{results['preset']}`, seed {results['seed']}, {results['images']['train']} / "
             f"{results['images']['val']} / {results['images']['test']} train / val / test photos, sequences "
             f"`{results['sequences']}`. Machine: {env['cpu']} ({env['cpu_count']} cores), torch {env['torch']}, "
-            f"kornia {env['kornia']}. Compute: {results['compute_s'] / 3600:.2f} h in total. Report written {when}.")
+            f"kornia {env['kornia']}. Compute: {results['compute_s'] / 3600:.2f} h in total (the cells' own times; "
+            f"this call: {results.get('wall_s_this_call', 0) / 3600:.2f} h of wall time with {results.get('jobs', 1)} "
+            f"job(s)). Report written {when}.")
     a = results["config"]["attack"]
     budget = (f"Attackers: {a['arch']} widths {a['widths']}, {a['steps']} steps at batch {a['batch']}, Adam lr "
               f"{a['lr']:g} ({a['lr_schedule']} schedule), every one trained from scratch with the same budget; seeds "
