@@ -328,6 +328,20 @@ class Bench:
             return f"{row}:{base}", root / str(row)
         return str(root / lam_name(float(row))), root / lam_name(float(row))
 
+    def seeds_for(self, row: str | float) -> list[int]:
+        """Attacker seeds of a row: all of them for the headline rows (raw, keypoints only, the
+        default λ), the config's seed for the rest."""
+        return self.seeds if row in ("raw", "kponly", self.cfg.joint_stage.lam) else self.seeds[:1]
+
+    def matrix_names(self, row: str | float) -> list[str]:
+        """The attacks besides ``direct`` on a row (raw and keypoints only: those that need no run)."""
+        extra = [n for n in self.attack_names if n != "direct"]
+        return [n for n in extra if not ATTACKS[n].get("needs_run")] if row in ("raw", "kponly") else extra
+
+    def raw_direct(self, base: str) -> Path:
+        """Raw's direct attack of the config's seed: the attacker that the matrix's attacks reuse."""
+        return self.out / base / "raw" / attack_folder(self.seeds[0], self.seeds[0])
+
     def floor_of(self, base: str, kponly: list[dict[str, Any]] | None = None) -> float:
         """The base's floor SSIM: the higher of keypoints only (mean over its seeds) and the mean image."""
         kp = kponly or [read_json(self.out / base / "kponly" / attack_folder(s, self.seeds[0]) / "metrics.json")
@@ -352,8 +366,7 @@ class Bench:
             if name == "direct":
                 self.attack(spec, w, cell / attack_folder(seed, self.seeds[0]), floor, seed)
             else:
-                raw_direct = self.out / base / "raw" / attack_folder(self.seeds[0], self.seeds[0])
-                self.attack(spec, w, cell / f"attack_{name}", floor, None, name, raw_direct)
+                self.attack(spec, w, cell / f"attack_{name}", floor, None, name, self.raw_direct(base))
         else:
             raise NinjaError(f"unknown bench cell kind {kind!r}")
 
@@ -361,8 +374,7 @@ class Bench:
         """Every training, attack and utility cell of the sweep as tasks with their dependencies
         (the mean image, SfM and faces stay in :meth:`run`). Priorities put the longest chain first:
         stages 1–2, then the joint stages, then the attacks waiting on them, then the rest."""
-        head_lam, tasks = self.cfg.joint_stage.lam, []
-        extra = [n for n in self.attack_names if n != "direct"]
+        tasks = []
         for base in self.bases:
             def key(*parts) -> str:
                 return "/".join([base, *map(str, parts)])
@@ -378,19 +390,19 @@ class Bench:
                                       priority=3))
             tasks.append(Task(key("raw", "utility"), "cell", ("utility", base, "raw"), priority=4))
             tasks += [Task(key("raw", f"attack_{n}"), "cell", ("attack", base, "raw", None, n), priority=5)
-                      for n in extra if not ATTACKS[n].get("needs_run")]
+                      for n in self.matrix_names("raw")]
             for lam in self.lams:
                 run = lam_name(lam)
                 trained = ()
                 if lam in train_todo:
                     tasks.append(Task(key(run), "cell", ("train", base, lam), (key("stages12"),), 1))
                     trained = (key(run),)
-                for s in (self.seeds if lam == head_lam else self.seeds[:1]):
+                for s in self.seeds_for(lam):
                     tasks.append(Task(key(run, attack_folder(s, self.seeds[0])), "cell", ("attack", base, lam, s),
                                       trained + kponly, 2))
                 tasks.append(Task(key(run, "utility"), "cell", ("utility", base, lam), trained, 4))
                 tasks += [Task(key(run, f"attack_{n}"), "cell", ("attack", base, lam, None, n),
-                               trained + kponly + (raw_direct,), 5) for n in extra]
+                               trained + kponly + (raw_direct,), 5) for n in self.matrix_names(lam)]
         return tasks
 
     def run_parallel(self) -> bool:
@@ -413,7 +425,6 @@ class Bench:
         self.attack("mean-image", None, mean_folder)
         if self.jobs > 1:  # the cells first, side by side; the pass below then only reads them back
             self.did_work |= self.run_parallel()
-        head_lam = self.cfg.joint_stage.lam
         per_base: dict[str, Any] = {}
         for base in self.bases:
             w = self.weights.get(base)
@@ -424,17 +435,16 @@ class Bench:
             floor = self.floor_of(base, kp)
             train = self.train_lams(base)
             cells = {"raw": root / "raw", "kponly": root / "kponly", **{lam: root / lam_name(lam) for lam in self.lams}}
-            seeds_of = {key: self.seeds if key in ("raw", "kponly", head_lam) else self.seeds[:1] for key in cells}
+            seeds_of = {key: self.seeds_for(key) for key in cells}
             lam_rows = {}
-            extra = [n for n in self.attack_names if n != "direct"]
-            raw_direct = root / "raw" / attack_folder(self.seeds[0], self.seeds[0])
+            raw_direct = self.raw_direct(base)
             matrix = {"raw": self.attack_matrix(f"raw:{base}", w, root / "raw",
-                                                [n for n in extra if not ATTACKS[n].get("needs_run")], None, raw_direct)}
+                                                self.matrix_names("raw"), None, raw_direct)}
             for lam in self.lams:
                 run = cells[lam]
                 self.attacks(str(run), w, run, seeds_of[lam], floor)
                 lam_rows[lam] = {"utility": self.utility(str(run), w, run / "utility"), "train": train[lam]}
-                matrix[lam] = self.attack_matrix(str(run), w, run, extra, floor, raw_direct)
+                matrix[lam] = self.attack_matrix(str(run), w, run, self.matrix_names(lam), floor, raw_direct)
             # every attack of this base now knows the floor; read them back with it
             loaded = {}
             for key, cell in cells.items():

@@ -19,7 +19,7 @@ import os
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from multiprocessing import get_context
 from typing import Any
 
@@ -37,7 +37,6 @@ class Task:
     args: tuple = ()
     deps: tuple[str, ...] = ()
     priority: int = 0  # among ready tasks the lowest runs first
-    kwargs: dict = field(default_factory=dict, hash=False)
 
 
 def cpu_cores() -> int:
@@ -60,9 +59,9 @@ def _init(obj: Any, threads: int, level: int) -> None:
     _WORKER = obj
 
 
-def _call(method: str, args: tuple, kwargs: dict) -> bool:
+def _call(method: str, args: tuple) -> bool:
     _WORKER.did_work = False
-    getattr(_WORKER, method)(*args, **kwargs)
+    getattr(_WORKER, method)(*args)
     return bool(_WORKER.did_work)
 
 
@@ -123,7 +122,7 @@ def run_tasks(tasks: list[Task], obj: Any, jobs: int, threads: int, desc: str = 
                     del pending[t.key]
                     log.info("%s: starting %s", desc, t.key)
                     started[t.key] = time.perf_counter()
-                    running[pool.submit(_call, t.method, t.args, t.kwargs)] = t
+                    running[pool.submit(_call, t.method, t.args)] = t
                 done, _ = wait(running, return_when=FIRST_COMPLETED)
                 for f in done:
                     t = running.pop(f)
