@@ -242,7 +242,8 @@ def test_speed_sections_write_the_results_contract(tmp_path):
 
 
 def test_training_throughput_times_the_joint_step_the_preset_trains():
-    """The speed benchmark's joint step includes Ψ's step exactly when stage 3 would train Ψ."""
+    """The speed benchmark's joint step includes Ψ's step exactly when stage 3 would train Ψ, and
+    runs the Θ-step in the precision stage 3 would."""
     from ninjadesc.config import get_preset
     from ninjadesc.speed import format_report, training_throughput
 
@@ -253,6 +254,12 @@ def test_training_throughput_times_the_joint_step_the_preset_trains():
         assert r["attacker_images_per_s"]["per_s"] > 0 and r["joint_images_per_s"]["per_s"] > 0
         report = format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1}, "training": r})
         assert ("with Ψ's step" in report) is with_psi
+    # an fp32 Θ-step under bf16 autocast (joint_stage.theta_amp=false) is timed as such and says so
+    cfg = get_preset("tiny").with_overrides({"runtime.amp": "bf16", "joint_stage.theta_amp": False})
+    r = training_throughput(cfg, 1, steps=1)
+    assert r["amp"] == "bfloat16" and r["joint_theta_step_amp"] is False
+    assert "Θ-step's pass through Φ in fp32" in format_report({"preset": "tiny", "training": r,
+                                                               "environment": {"cpu": "x", "torch_threads": 1}})
 
 
 @pytest.fixture

@@ -655,3 +655,29 @@ def test_joint_stage_with_utility_projection_logs_and_records_it(data, tmp_path)
 
     with pytest.raises(NinjaError, match="projection_floor"):
         run(cfg.with_overrides({"joint_stage.projection_floor": -1.0}), 1.0, "bad")
+
+
+def test_theta_amp_off_runs_the_theta_step_in_fp32_and_is_recorded(data, tmp_path):
+    """``joint_stage.theta_amp=false`` under a bf16 ``runtime.amp``: the first Θ-step (before any
+    Φ-step) is the fp32 run's exactly, where the bf16 Θ-step's L_recon differs; only then does the
+    setting enter the checkpoint's resume metadata."""
+    from ninjadesc.training.stages import joint_resume_metadata
+
+    one = {"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 1}
+
+    def run(overrides, folder):
+        c = data.cfg.with_overrides({**one, **overrides})
+        torch.manual_seed(0)
+        ninja = NinjaNet.from_conf(c.ninja)
+        phi = build_inversion("unet", 128, c.inversion.widths)
+        r = stage_joint(ninja, phi, 1.0, data.pairs, data.val_pairs, data.train, data.val, c, tmp_path / folder,
+                        DistInfo(), recon=data.recon)
+        return r["history"][0]["train_recon_theta"], _params(ninja)
+
+    r_fp32, w_fp32 = run({"runtime.amp": "off"}, "fp32")
+    r_mixed, w_mixed = run({"runtime.amp": "bf16", "joint_stage.theta_amp": False}, "mixed")
+    r_bf16, _ = run({"runtime.amp": "bf16"}, "bf16")
+    assert r_mixed == r_fp32 and _same(w_mixed, w_fp32)
+    assert r_bf16 != r_fp32
+    assert joint_resume_metadata(data.cfg.with_overrides({"joint_stage.theta_amp": False}))["theta_amp"] is False
+    assert "theta_amp" not in joint_resume_metadata(data.cfg)

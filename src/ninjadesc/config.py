@@ -169,6 +169,9 @@ class JointStageConf:
     # ... and only on the Θ-steps whose L_util is above this (0: on every step): below it the plain
     # sum, so Θ may spend matching down to this level of L_util and is held there
     projection_floor: float = 0.0
+    # the Θ-step's pass through Φ (the adversarial gradient) under ``runtime.amp``; false: in fp32
+    # whatever ``runtime.amp`` says (the Φ-steps, stage 2 and the attackers stay under it)
+    theta_amp: bool = True
     # which epoch's Θ is kept: ``last`` (consistent with the objective; the paper's FPR95 rule can
     # keep an early, less private epoch) or ``fpr95`` (the paper's rule, for reproductions)
     select: str = "last"

@@ -224,9 +224,11 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
     psi = InverseMLP(128) if mu else None
     opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
 
+    theta_amp = amp if cfg.joint_stage.theta_amp else None  # as stage 3 runs the Θ-step's pass through Φ
+
     def joint_steps():
         for _ in range(steps):
-            theta_step(ninja, MultiForward(ninja), phi, opt_t, lam, pa, pp, batch, recon, s, amp, psi, mu)
+            theta_step(ninja, MultiForward(ninja), phi, opt_t, lam, pa, pp, batch, recon, s, theta_amp, psi, mu)
             phi_step(ninja, phi, phi, opt, batch, recon, s, amp)
             if psi is not None:
                 psi_step(ninja, psi, opt_psi, batch)
@@ -234,7 +236,8 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
     att = _rate(timeit(attacker_steps, repeats), steps * b)
     joint = _rate(timeit(joint_steps, repeats), steps * b)
     return {"amp": str(amp).replace("torch.", "") if amp else "fp32", "batch": b, "map_size": s,
-            "attacker_images_per_s": att, "joint_images_per_s": joint, "joint_with_inverse_adversary": psi is not None}
+            "attacker_images_per_s": att, "joint_images_per_s": joint, "joint_with_inverse_adversary": psi is not None,
+            "joint_theta_step_amp": theta_amp is not None}
 
 
 SECTIONS = ("encode", "match", "extract", "train", "convert")
@@ -303,7 +306,9 @@ def format_report(res: dict[str, Any]) -> str:
         lines += ["", f"training ({t['amp']}, batch {t['batch']}, {t['map_size']}² maps):",
                   f"  attacker step {a['per_s']:.1f} images/s [{a['per_s_min']:.1f}–{a['per_s_max']:.1f}]",
                   f"  joint step    {j['per_s']:.1f} images/s [{j['per_s_min']:.1f}–{j['per_s_max']:.1f}]"
-                  + (" (with Ψ's step)" if t.get("joint_with_inverse_adversary") else "")]
+                  + (" (with Ψ's step)" if t.get("joint_with_inverse_adversary") else "")
+                  + (" (the Θ-step's pass through Φ in fp32)" if t["amp"] != "fp32" and t.get("joint_theta_step_amp") is False
+                     else "")]
     if "convert" in res:
         c = res["convert"]
         lines += ["", f"convert, generated file of {c['fp32']['descriptors']} descriptors in {c['fp32']['images']} "

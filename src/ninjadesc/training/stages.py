@@ -369,7 +369,7 @@ def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
     """The settings a stage-3 checkpoint must share with the config that resumes it: the joint
     stage's :data:`JOINT_RESUME_KEYS`, and L_util's settings where they differ from the paper's
     (only then, so that checkpoints from before those options still resume), and the utility
-    projection where it is on (likewise)."""
+    projection where it is on (likewise), and an fp32 Θ-step where it is asked for (likewise)."""
     jc, terms = cfg.joint_stage, utility_terms(cfg)
     joint = {k: getattr(jc, k) for k in JOINT_RESUME_KEYS}
     if terms.margin != 1.0:
@@ -382,6 +382,8 @@ def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
     if jc.utility_projection:
         joint["utility_projection"] = True
         joint["projection_floor"] = jc.projection_floor
+    if not jc.theta_amp:
+        joint["theta_amp"] = False
     return joint
 
 
@@ -446,7 +448,8 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
-                           batches[0], recon, size, amp, psi, mu, terms=terms, project=project,
+                           batches[0], recon, size, amp if jc.theta_amp else None, psi, mu, terms=terms,
+                           project=project,
                            floor=jc.projection_floor)
             for key in PROJECTION_LOG:
                 if key in t:
