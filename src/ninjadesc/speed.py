@@ -307,8 +307,8 @@ def format_report(res: dict[str, Any]) -> str:
                   f"  attacker step {a['per_s']:.1f} images/s [{a['per_s_min']:.1f}–{a['per_s_max']:.1f}]",
                   f"  joint step    {j['per_s']:.1f} images/s [{j['per_s_min']:.1f}–{j['per_s_max']:.1f}]"
                   + (" (with Ψ's step)" if t.get("joint_with_inverse_adversary") else "")
-                  + (" (the Θ-step's pass through Φ in fp32)" if t["amp"] != "fp32" and t.get("joint_theta_step_amp") is False
-                     else "")]
+                  + (" (the Θ-step's pass through Φ in fp32)"
+                     if t["amp"] != "fp32" and t.get("joint_theta_step_amp") is False else "")]
     if "convert" in res:
         c = res["convert"]
         lines += ["", f"convert, generated file of {c['fp32']['descriptors']} descriptors in {c['fp32']['images']} "

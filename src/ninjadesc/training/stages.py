@@ -449,8 +449,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
                            batches[0], recon, size, amp if jc.theta_amp else None, psi, mu, terms=terms,
-                           project=project,
-                           floor=jc.projection_floor)
+                           project=project, floor=jc.projection_floor)
             for key in PROJECTION_LOG:
                 if key in t:
                     tot[key] = tot.get(key, 0.0) + t[key]
