@@ -193,7 +193,8 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
     from ninjadesc.models.inversion import build_inversion
     from ninjadesc.models.ninjanet import NinjaNet
     from ninjadesc.models.perceptual import build_perceptual
-    from ninjadesc.training.stages import MultiForward, inverse_weight, phi_step, psi_step, theta_step
+    from ninjadesc.training.stages import (MultiForward, inverse_weight, phi_step, psi_step, theta_step,
+                                           theta_step_amp)
 
     dev = torch.device("cpu")
     amp = amp_dtype(cfg.runtime.amp, dev)
@@ -224,7 +225,7 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
     psi = InverseMLP(128) if mu else None
     opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
 
-    theta_amp = amp if cfg.joint_stage.theta_amp else None  # as stage 3 runs the Θ-step's pass through Φ
+    theta_amp = theta_step_amp(cfg, amp)  # as stage 3 runs the Θ-step's pass through Φ
 
     def joint_steps():
         for _ in range(steps):

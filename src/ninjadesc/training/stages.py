@@ -135,6 +135,12 @@ def joint_lr(cfg: Config) -> float:
     return cfg.joint_stage.lr_sift if cfg.base == "sift" else cfg.joint_stage.lr
 
 
+def theta_step_amp(cfg: Config, amp: torch.dtype | None) -> torch.dtype | None:
+    """The autocast dtype of the Θ-step's pass through Φ: stage 3's ``amp``, or None (fp32) where
+    ``joint_stage.theta_amp`` is off."""
+    return amp if cfg.joint_stage.theta_amp else None
+
+
 def inverse_weight(cfg: Config, lam: float) -> float:
     """Ψ's term's own weight in the Θ-step: λ · ``joint_stage.inverse_ratio`` (0 without λ: no Ψ)."""
     return lam * cfg.joint_stage.inverse_ratio
@@ -394,6 +400,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     seed = cfg.runtime.seed
     dev = d.device
     amp = amp_dtype(cfg.runtime.amp, dev)
+    theta_amp = theta_step_amp(cfg, amp)
     ninja.to(dev)
     phi.to(dev)
     theta = wrap_ddp(MultiForward(ninja), d)
@@ -448,8 +455,8 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
-                           batches[0], recon, size, amp if jc.theta_amp else None, psi, mu, terms=terms,
-                           project=project, floor=jc.projection_floor)
+                           batches[0], recon, size, theta_amp, psi, mu, terms=terms, project=project,
+                           floor=jc.projection_floor)
             for key in PROJECTION_LOG:
                 if key in t:
                     tot[key] = tot.get(key, 0.0) + t[key]
