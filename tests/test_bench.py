@@ -143,7 +143,7 @@ def _numbers(out):
     res = json.loads((out / "results.json").read_text())
     rows = res["bases"]["sift"]["rows"]
     for row in rows.values():
-        row.pop("wall_s"), row.pop("train_wall_s", None)
+        row.pop("wall_s"), row.pop("train_wall_s", None), row.pop("train_seed_compute_s", None)
         for a in (row.get("attacks") or {}).values():
             a.pop("wall_s")
     return rows
@@ -167,6 +167,58 @@ def test_bench_jobs_side_by_side_give_the_same_numbers(photo_sets, sequences, tm
     assert Config.load(tmp_path / "two" / "sift" / "lam_2" / "attack" / "config.yaml").runtime.threads == 1
     r = CliRunner().invoke(cli, [*args, "--jobs", "2", "--out", str(tmp_path / "two")])
     assert r.exit_code == 0 and "nothing recomputed" in r.output
+
+
+def test_bench_training_seeds_add_cells_and_become_the_rows_mean(photo_sets, sequences, tmp_path):
+    """--train-seeds trains every λ again under each further seed, in sibling cells; the λ rows are
+    the means over the seeds with two-way intervals, and --jobs 2 computes the same cells."""
+    import numpy as np
+
+    from ninjadesc.evaluation.stats import mean_ci
+
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--bases", "sift",
+            "--lams", "0,2.0", "--train-seeds", "0,3", "--preset", "tiny", "--set", "joint_stage.lam=2.0",
+            "--set", "runtime.threads=1"]
+    one = tmp_path / "one"
+    r = CliRunner().invoke(cli, [*args, "--out", str(one)])
+    assert r.exit_code == 0, r.output
+    root = one / "sift"
+    for cell in ("stages12_train3/stages12.json", "lam_2_train3/metrics.json", "lam_2_train3/attack/metrics.json",
+                 "lam_2_train3/utility/metrics.json", "lam_0_train3/attack/metrics.json"):
+        assert (root / cell).is_file(), cell
+    assert not (root / "lam_2_train0").exists() and not (root / "raw_train3").exists()
+    run3 = json.loads((root / "lam_2_train3" / "metrics.json").read_text())
+    assert run3["train_seed"] == 3 and run3["stages12_from"].endswith("stages12_train3")
+    assert Config.load(root / "lam_2_train3" / "config.yaml").runtime.seed == 3
+    att0 = json.loads((root / "lam_2" / "attack" / "metrics.json").read_text())
+    att3 = json.loads((root / "lam_2_train3" / "attack" / "metrics.json").read_text())
+    assert att3["seed"] == att0["seed"] == 0  # one attacker per training seed, the config's seed
+    assert att3["per_image"]["ssim"] != att0["per_image"]["ssim"]  # another NinjaNet
+    res = json.loads((one / "results.json").read_text())
+    assert res["train_seeds"] == [0, 3]
+    row = res["bases"]["sift"]["rows"]["lam_2"]
+    assert row["train_seeds"] == [0, 3] and row["ssim_per_train_seed"] == [att0["ssim"], att3["ssim"]]
+    assert row["ssim"] == pytest.approx((att0["ssim"] + att3["ssim"]) / 2)
+    by_seed = np.array([att0["per_image"]["ssim"], att3["per_image"]["ssim"]])
+    assert row["ssim_per_image"] == pytest.approx(by_seed.mean(0).tolist())
+    assert row["ssim_ci"] == pytest.approx(mean_ci(by_seed))
+    u0 = json.loads((root / "lam_2" / "utility" / "metrics.json").read_text())["mma"]["3"]
+    u3 = json.loads((root / "lam_2_train3" / "utility" / "metrics.json").read_text())["mma"]["3"]
+    assert row["mma@3_per_train_seed"] == [u0, u3] and row["mma@3"] == pytest.approx((u0 + u3) / 2)
+    raw = res["bases"]["sift"]["rows"]["raw"]
+    floor = res["bases"]["sift"]["floor_ssim"]
+    assert row["gap_closed_pct"] == pytest.approx(100 * (raw["ssim"] - row["ssim"]) / (raw["ssim"] - floor))
+    assert row["ssim_diff_vs_raw"]["mean"] == pytest.approx(row["ssim"] - raw["ssim"])
+    assert "train_seeds" not in raw and "training seeds: SSIM" in (one / "report.md").read_text()
+    # the same cells side by side, and a finished bench does nothing
+    r = CliRunner().invoke(cli, [*args, "--jobs", "2", "--out", str(tmp_path / "two")])
+    assert r.exit_code == 0, r.output
+    assert _numbers(one) == _numbers(tmp_path / "two")
+    r = CliRunner().invoke(cli, [*args, "--out", str(one)])
+    assert r.exit_code == 0 and "nothing recomputed" in r.output
+    r = CliRunner().invoke(cli, [*args[:-4], "--train-seeds", "0,x", "--out", str(one)])
+    assert r.exit_code == 2 and "--train-seeds takes comma-separated integers" in r.output
 
 
 def test_task_plans_are_checked_and_a_failed_cell_is_named(tmp_path):

@@ -90,3 +90,57 @@ def test_lambda_curve_flags_a_rise_beyond_its_interval():
                          "lam_2": row(2.0, -0.1)})
     assert flat["monotone"] is True
     assert lambda_curve({"lam_0": row(0.0, 0.0)}) == {"steps": [], "monotone": None}
+
+
+def _two_way_reference(raw, runs, floors, n=4000, seed=2):
+    """An independent two-way bootstrap, one resample at a time: draw the training runs and the
+    images with replacement, average the drawn runs per image, recompute both statistics."""
+    rng = np.random.default_rng(seed)
+    s, m = runs.shape
+    diffs, gaps = [], []
+    for _ in range(n):
+        i, k = rng.integers(0, m, m), rng.integers(0, s, s)
+        x = runs[k][:, i].mean()
+        r, fl = raw[i].mean(), max(f[i].mean() for f in floors)
+        diffs.append(x - r)
+        gaps.append((r - x) / (r - fl))
+    return np.percentile(diffs, [2.5, 97.5]), np.percentile(gaps, [2.5, 97.5])
+
+
+def test_training_seeds_widen_the_interval_through_a_two_way_bootstrap():
+    rng = np.random.default_rng(5)
+    n = 120
+    raw = 0.47 + 0.1 * rng.standard_normal(n)
+    photo = raw - 0.15 + 0.02 * rng.standard_normal(n)  # what every training seed shares
+    runs = np.stack([photo + shift for shift in (-0.03, 0.0, 0.04)])  # three seeds, three levels
+    floor = 0.25 + 0.08 * rng.standard_normal(n)
+    out = paired_privacy(raw, runs, [floor])
+    assert out["train_seeds"] == 3
+    assert out["diff"]["mean"] == pytest.approx(runs.mean() - raw.mean())
+    assert out["gap_closed"]["mean"] == pytest.approx((raw.mean() - runs.mean()) / (raw.mean() - floor.mean()))
+    ci_diff, ci_gap = _two_way_reference(raw, runs, [floor])
+    assert out["diff"]["ci"] == pytest.approx(list(ci_diff), abs=0.003)
+    assert out["gap_closed"]["ci"] == pytest.approx(list(ci_gap), abs=0.015)
+    # the seeds' spread is folded in: wider than the interval over photos of their per-image mean
+    photos_only = paired_privacy(raw, runs.mean(0), [floor])["diff"]["ci"]
+    assert out["diff"]["ci"][1] - out["diff"]["ci"][0] > 3 * (photos_only[1] - photos_only[0])
+    # one seed is the photo bootstrap; identical seeds resample to the same values as one
+    assert paired_privacy(raw, runs[:1], [floor]) == paired_privacy(raw, runs[0], [floor])
+    same = paired_privacy(raw, np.stack([photo, photo]), [floor])["diff"]["ci"]
+    assert same == pytest.approx(paired_privacy(raw, photo, [floor])["diff"]["ci"], abs=0.002)
+    lo, hi = mean_ci(runs)
+    assert lo < runs.mean() < hi and hi - lo > 0.04
+
+
+def test_two_way_differences_stay_paired_by_training_seed():
+    """Two λs trained from the same seeds share each seed's level: the difference keeps the pairing."""
+    rng = np.random.default_rng(6)
+    photo = 0.35 + 0.1 * rng.standard_normal(100)
+    level = np.array([-0.04, 0.0, 0.05])[:, None]
+    a = photo + level + 0.005 * rng.standard_normal((3, 100))
+    b = a - 0.02 + 0.005 * rng.standard_normal((3, 100))
+    d = paired_diff(a, b)
+    assert d["mean"] == pytest.approx(b.mean() - a.mean())
+    assert d["ci"][0] < -0.02 < d["ci"][1] and d["ci"][1] < 0  # the shared seed levels cancel
+    with pytest.raises(ValueError, match="same number"):
+        paired_diff(a, b[:2])

@@ -26,6 +26,18 @@ cells — raw, keypoints only and the default λ (``joint_stage.lam``) — in th
 other cell has one attacker (the config's seed). Per-image SSIMs are averaged over seeds, and each
 λ row carries paired bootstrap 95 % intervals over the test images (:mod:`ninjadesc.evaluation.stats`).
 
+Extra training seeds (``--train-seeds 0,1,2``) train every λ again from scratch under each other
+seed (``runtime.seed``: the training pairs, the initialisation, the batches), in sibling cells::
+
+    OUT/<base>/stages12_train<s>/   stages 1–2 under training seed s
+    OUT/<base>/lam_<λ>_train<s>/    stage 3 from them, with attack/ (the config's attacker seed) and utility/
+
+A λ row's figures are then the mean over its training seeds (each seed's per-image SSIM first
+averaged over that cell's attacker seeds), and its intervals resample the training seeds as well as
+the test images (:mod:`ninjadesc.evaluation.stats`; λs are paired by seed as by image). The extra
+attacker seeds, the attack matrix, SfM, faces and the reconstructions figure stay on the config's
+training seed, the cells without a suffix.
+
 ``--faces DIR`` scores every row's direct attacker (trained on the usual photos) on the face photos
 in DIR, with the rate at which a face detector finds the original's face in the reconstructions
 (:mod:`ninjadesc.evaluation.faces`), and draws ``faces.png``.
@@ -70,6 +82,11 @@ def lam_name(lam: float) -> str:
     return f"lam_{lam:g}"
 
 
+def train_suffix(train_seed: int | None, base_seed: int) -> str:
+    """The folder suffix of a training seed's cells: none for the config's seed, ``_train<s>`` else."""
+    return "" if train_seed is None or train_seed == base_seed else f"_train{train_seed}"
+
+
 def default_lams(cfg: Config) -> list[float]:
     """The λ sweep when none is given: 0 (stage 1 alone), the preset's λ (``joint_stage.lam``) and
     ten times it, so that the default λ is always a cell and the curve spans a decade."""
@@ -88,7 +105,8 @@ class Bench:
                  weights: dict[str, str], lams: list[float], out: Path, d: DistInfo,
                  cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False,
                  seeds: list[int] | None = None, sfm_dir: str | Path | None = None,
-                 attacks: list[str] | None = None, faces: ImageSet | None = None, jobs: int = 1):
+                 attacks: list[str] | None = None, faces: ImageSet | None = None, jobs: int = 1,
+                 train_seeds: list[int] | None = None):
         self.cfg, self.images = cfg, images
         self.sequences = [Path(sequences)] if isinstance(sequences, (str, Path)) else [Path(p) for p in sequences]
         # repeats dropped: each base and λ is one set of cells
@@ -109,6 +127,7 @@ class Bench:
         self.jobs = jobs
         base_seed = cfg.runtime.seed
         self.seeds = list(dict.fromkeys([base_seed, *(seeds or [])]))  # the config's seed first, no repeats
+        self.train_seeds = list(dict.fromkeys([base_seed, *(train_seeds or [])]))
         if len(self.seeds) > 1 and cfg.joint_stage.lam not in lams:
             log.warning("bench: the default λ = %g (joint_stage.lam) is not in --lams; only raw and keypoints-only "
                         "get the extra seeds", cfg.joint_stage.lam)
@@ -246,16 +265,28 @@ class Bench:
                              for v, f in zip(m["ssim"], det["found"])])
         return out, columns, captions
 
-    def base_cfg(self, base: str) -> Config:
-        return self.cfg.with_overrides({"base": base, "base_weights": self.weights.get(base)})
+    def base_cfg(self, base: str, train_seed: int | None = None) -> Config:
+        """The base's config; under ``train_seed`` (default the config's seed) for its training cells."""
+        over = {"base": base, "base_weights": self.weights.get(base)}
+        if train_seed is not None:
+            over["runtime.seed"] = train_seed
+        return self.cfg.with_overrides(over)
 
-    def stages12(self, base: str):
-        """``(data, Θ, Φ, results)`` of the base's stages 1–2 (``OUT/<base>/stages12``): trained now, or
-        reused when finished with the same settings."""
-        cfg = self.base_cfg(base)
+    def stages12_dir(self, base: str, train_seed: int | None = None) -> Path:
+        return self.out / base / ("stages12" + train_suffix(train_seed, self.seeds[0]))
+
+    def run_dir(self, base: str, lam: float, train_seed: int | None = None) -> Path:
+        """A λ's run folder: ``lam_<λ>`` under the config's training seed, ``lam_<λ>_train<s>`` under another."""
+        return self.out / base / (lam_name(lam) + train_suffix(train_seed, self.seeds[0]))
+
+    def stages12(self, base: str, train_seed: int | None = None):
+        """``(data, Θ, Φ, results)`` of the base's stages 1–2 (``OUT/<base>/stages12``, or
+        ``stages12_train<s>`` under another training seed): trained now, or reused when finished
+        with the same settings."""
+        cfg = self.base_cfg(base, train_seed)
         self.did_work = True
         data = prepare(cfg, self.images["train"], self.images["val"], self.d, self.cache_dir, self.skip_bad)
-        s12 = self.out / base / "stages12"
+        s12 = self.stages12_dir(base, train_seed)
         done = s12 / "stages12.json"
         r12 = read_json(done) if done.is_file() else None
         # why these stages 1–2 cannot be reused: finished with other settings, or interrupted with them
@@ -279,27 +310,30 @@ class Bench:
                 write_json(s12 / "stages12.json", r12)
         return data, theta0, phi0, r12
 
-    def lams_to_train(self, base: str, lams: list[float] | None = None) -> list[float]:
-        """The λs (of ``lams``, default all) whose run is missing or stale."""
-        cfg, root = self.base_cfg(base), self.out / base
+    def lams_to_train(self, base: str, lams: list[float] | None = None,
+                      train_seed: int | None = None) -> list[float]:
+        """The λs (of ``lams``, default all) whose run (under ``train_seed``) is missing or stale."""
+        cfg = self.base_cfg(base, train_seed)
         return [lam for lam in (self.lams if lams is None else lams)
-                if not _reusable(root / lam_name(lam), "metrics.json", lam_config(cfg, lam), LAM_SECTIONS)]
+                if not _reusable(self.run_dir(base, lam, train_seed), "metrics.json", lam_config(cfg, lam),
+                                 LAM_SECTIONS)]
 
-    def train_lams(self, base: str, lams: list[float] | None = None) -> dict[float, dict[str, Any]]:
+    def train_lams(self, base: str, lams: list[float] | None = None,
+                   train_seed: int | None = None) -> dict[float, dict[str, Any]]:
         """Stages 1–2 once, then stage 3 for every λ (of ``lams``, default all) missing, all from the
-        same stage-2 state."""
-        cfg = self.base_cfg(base)
-        root = self.out / base
+        same stage-2 state; under ``train_seed`` (default the config's seed)."""
+        cfg = self.base_cfg(base, train_seed)
         lams = self.lams if lams is None else lams
-        todo = self.lams_to_train(base, lams)
-        results = {lam: read_json(root / lam_name(lam) / "metrics.json") for lam in lams if lam not in todo}
+        todo = self.lams_to_train(base, lams, train_seed)
+        results = {lam: read_json(self.run_dir(base, lam, train_seed) / "metrics.json") for lam in lams
+                   if lam not in todo}
         if not todo:
             return results
-        data, theta0, phi0, r12 = self.stages12(base)
-        s12 = root / "stages12"
+        data, theta0, phi0, r12 = self.stages12(base, train_seed)
+        s12 = self.stages12_dir(base, train_seed)
         for lam in todo:
             t0 = time.perf_counter()
-            run = root / lam_name(lam)
+            run = self.run_dir(base, lam, train_seed)
             lcfg = lam_config(cfg, lam)
             data.cfg = lcfg
             theta, phi = copy.deepcopy(theta0), copy.deepcopy(phi0)
@@ -310,7 +344,8 @@ class Bench:
                 run.mkdir(parents=True, exist_ok=True)
                 lcfg.save(run / "config.yaml")
             r3 = train_stage_3(data, theta, phi, run, self.d, resume=True)
-            m = {"protocol": PROTOCOL_VERSION, "base": base, "lambda": lam, "preset": cfg.preset,
+            m = {"protocol": PROTOCOL_VERSION, "base": base, "lambda": lam, "train_seed": cfg.runtime.seed,
+                 "preset": cfg.preset,
                  "stages": {**{k: v for k, v in r12.items() if k.startswith("stage")}, "stage3_joint": r3},
                  "final_val_fpr95": r3["best_score"], "stage3_select": lcfg.joint_stage.select,
                  "stage3_selected_epoch": r3["best_epoch"], "wall_s": time.perf_counter() - t0,
@@ -320,13 +355,29 @@ class Bench:
             results[lam] = m
         return results
 
+    def train_seed_runs(self, base: str, floor: float) -> dict[float, list[dict[str, Any]]]:
+        """Every λ's cells under the further training seeds: ``{λ: [{"train_seed", "train",
+        "attack": [metrics], "utility"}, …]}`` in ``train_seeds`` order (computed where missing)."""
+        w = self.weights.get(base)
+        out: dict[float, list[dict[str, Any]]] = {lam: [] for lam in self.lams}
+        for ts in self.train_seeds[1:]:
+            train = self.train_lams(base, None, ts)
+            for lam in self.lams:
+                run = self.run_dir(base, lam, ts)
+                folder = run / attack_folder(self.seeds[0], self.seeds[0])
+                self.attack(str(run), w, folder, floor, self.seeds[0])
+                _record_floor(folder, floor)
+                out[lam].append({"train_seed": ts, "train": train[lam], "attack": [load_attack(folder)],
+                                 "utility": self.utility(str(run), w, run / "utility")})
+        return out
+
     # ------------------------------------------------------------------ cells side by side (--jobs)
-    def row_cell(self, base: str, row: str | float) -> tuple[str, Path]:
-        """``(descriptor spec, cell folder)`` of a row: ``raw``, ``kponly`` or a λ."""
-        root = self.out / base
+    def row_cell(self, base: str, row: str | float, train_seed: int | None = None) -> tuple[str, Path]:
+        """``(descriptor spec, cell folder)`` of a row: ``raw``, ``kponly`` or a λ (under ``train_seed``)."""
         if row in ("raw", "kponly"):
-            return f"{row}:{base}", root / str(row)
-        return str(root / lam_name(float(row))), root / lam_name(float(row))
+            return f"{row}:{base}", self.out / base / str(row)
+        run = self.run_dir(base, float(row), train_seed)
+        return str(run), run
 
     def seeds_for(self, row: str | float) -> list[int]:
         """Attacker seeds of a row: all of them for the headline rows (raw, keypoints only, the
@@ -350,18 +401,18 @@ class Bench:
         return max(float(np.mean([a["ssim"] for a in kp])), mean["ssim"])
 
     def cell(self, kind: str, base: str, row: str | float | None = None, seed: int | None = None,
-             name: str = "direct") -> None:
+             name: str = "direct", train_seed: int | None = None) -> None:
         """One cell of :meth:`plan` (the sequential :meth:`run` computes the same cells in the same folders)."""
         w = self.weights.get(base)
         if kind == "stages12":
-            self.stages12(base)
+            self.stages12(base, train_seed)
         elif kind == "train":
-            self.train_lams(base, [float(row)])
+            self.train_lams(base, [float(row)], train_seed)
         elif kind == "utility":
-            spec, cell = self.row_cell(base, row)
+            spec, cell = self.row_cell(base, row, train_seed)
             self.utility(spec, w, cell / "utility")
         elif kind == "attack":
-            spec, cell = self.row_cell(base, row)
+            spec, cell = self.row_cell(base, row, train_seed)
             floor = None if row in ("raw", "kponly") else self.floor_of(base)
             if name == "direct":
                 self.attack(spec, w, cell / attack_folder(seed, self.seeds[0]), floor, seed)
@@ -403,6 +454,21 @@ class Bench:
                 tasks.append(Task(key(run, "utility"), "cell", ("utility", base, lam), trained, 4))
                 tasks += [Task(key(run, f"attack_{n}"), "cell", ("attack", base, lam, None, n),
                                trained + kponly + (raw_direct,), 5) for n in self.matrix_names(lam)]
+            for ts in self.train_seeds[1:]:  # each further training seed: its own stages 1–2 and λ runs
+                s12 = "stages12" + train_suffix(ts, self.seeds[0])
+                todo = self.lams_to_train(base, None, ts)
+                if todo:
+                    tasks.append(Task(key(s12), "cell", ("stages12", base, None, None, "direct", ts), priority=0))
+                for lam in self.lams:
+                    run = self.run_dir(base, lam, ts).name
+                    trained = ()
+                    if lam in todo:
+                        tasks.append(Task(key(run), "cell", ("train", base, lam, None, "direct", ts), (key(s12),), 1))
+                        trained = (key(run),)
+                    tasks.append(Task(key(run, "attack"), "cell", ("attack", base, lam, self.seeds[0], "direct", ts),
+                                      trained + kponly, 2))
+                    tasks.append(Task(key(run, "utility"), "cell", ("utility", base, lam, None, "direct", ts),
+                                      trained, 4))
         return tasks
 
     def run_parallel(self) -> bool:
@@ -456,6 +522,8 @@ class Bench:
             for lam in self.lams:
                 lam_rows[lam]["attack"] = loaded[lam]
                 lam_rows[lam]["matrix"] = matrix[lam]
+            for lam, runs in self.train_seed_runs(base, floor).items():
+                lam_rows[lam]["train_seed_runs"] = runs
             per_base[base] = {"raw": {"attack": loaded["raw"], "utility": raw_u, "matrix": matrix["raw"]},
                               "kponly": {"attack": loaded["kponly"]},
                               "mean-image": {"attack": [load_attack(mean_folder)]},
@@ -608,6 +676,33 @@ def attack_row(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return row
 
 
+def train_seed_row(att: dict[str, Any], util: dict[str, Any], runs: list[dict[str, Any]],
+                   raw_u: dict[str, Any] | None, train_seeds: list[int], seed: int = 0) -> dict[str, Any]:
+    """A λ row over its training seeds: the config seed's :func:`attack_row` and :func:`utility_row`
+    (``att``, ``util``) with the further seeds' cells (``runs``, from :meth:`Bench.train_seed_runs`).
+    SSIM, MAE, PSNR and every utility figure become means over the seeds; ``ssim_per_image`` the
+    per-image mean, ``ssim_per_image_by_train_seed`` the ``(S, n)`` values behind it and ``ssim_ci``
+    their two-way interval; the per-seed SSIM, MMA@3 and FPR95 are kept beside them."""
+    atts = [att, *(attack_row(r["attack"]) for r in runs)]
+    utils = [util, *(utility_row(r["utility"], raw_u) for r in runs)]
+    by_seed = np.array([a["ssim_per_image"] for a in atts])
+    row: dict[str, Any] = {k: float(np.mean([a[k] for a in atts])) for k in ("mae", "ssim", "psnr")}
+    row.update({"train_seeds": list(train_seeds), "ssim_per_train_seed": [a["ssim"] for a in atts],
+                "ssim_per_image_by_train_seed": by_seed.tolist(), "ssim_per_image": by_seed.mean(0).tolist(),
+                "ssim_ci": mean_ci(by_seed, seed), "converged_per_train_seed": [a["converged"] for a in atts]})
+    row["ssim_train_seed_range"] = [min(row["ssim_per_train_seed"]), max(row["ssim_per_train_seed"])]
+    for k in util:
+        vals = [u.get(k) for u in utils]
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+            row[k] = float(np.mean(vals))
+    for k in ("mma@3", "fpr95"):
+        row[f"{k}_per_train_seed"] = [u.get(k) for u in utils]
+    # the further seeds' joint stages, attackers and utility (their stages 1–2 are counted per base)
+    row["train_seed_compute_s"] = float(sum((r["train"].get("wall_s") or 0) + (r["utility"] or {}).get("seconds", 0)
+                                            for r in runs) + sum(a["wall_s"] for a in atts[1:]))
+    return row
+
+
 def matrix_row(direct: dict[str, Any], matrix: dict[str, dict[str, Any]] | None) -> dict[str, Any]:
     """``attacks``: ``{name: {ssim, psnr, mae, wall_s}}`` (direct: its :func:`attack_row`, the mean
     over its seeds) and ``worst_case``: the attack with the highest SSIM (the most revealing)."""
@@ -619,14 +714,20 @@ def matrix_row(direct: dict[str, Any], matrix: dict[str, dict[str, Any]] | None)
     return {"attacks": attacks, "worst_case": {"ssim": attacks[worst]["ssim"], "attack": worst}}
 
 
+def _per_image(row: dict[str, Any]) -> list:
+    """A row's per-image SSIMs for the intervals: ``(S, n)`` over its training seeds where it has several."""
+    return row.get("ssim_per_image_by_train_seed") or row["ssim_per_image"]
+
+
 def lambda_curve(rows: dict[str, Any], seed: int = 0) -> dict[str, Any]:
     """SSIM along λ: for each pair of neighbouring λs (ascending), the paired difference
-    SSIM(larger λ) − SSIM(smaller λ) over the test images with its 95 % CI, and ``monotone``: True
-    when no step rises beyond its interval (lower end > 0), the reading the λ knob needs."""
+    SSIM(larger λ) − SSIM(smaller λ) over the test images (and training seeds, where there are
+    several) with its 95 % CI, and ``monotone``: True when no step rises beyond its interval (lower
+    end > 0), the reading the λ knob needs."""
     lams = sorted((r["lambda"], r) for k, r in rows.items() if k.startswith("lam_"))
     steps = []
     for (la, a), (lb, b) in zip(lams, lams[1:]):
-        d = paired_diff(a["ssim_per_image"], b["ssim_per_image"], seed)
+        d = paired_diff(_per_image(a), _per_image(b), seed)
         rises = d["ci"] is not None and d["ci"][0] > 0
         steps.append({"from": la, "to": lb, "ssim_diff": d["mean"], "ci": d["ci"], "rises": rises})
     return {"steps": steps, "monotone": not any(s["rises"] for s in steps) if steps else None}
@@ -634,6 +735,7 @@ def lambda_curve(rows: dict[str, Any], seed: int = 0) -> dict[str, Any]:
 
 def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
     out: dict[str, Any] = {"preset": bench.cfg.preset, "seed": bench.cfg.runtime.seed, "attack_seeds": bench.seeds,
+                           "train_seeds": bench.train_seeds,
                            "attacks": bench.attack_names,
                            "headline_lambda": bench.cfg.joint_stage.lam, "bases": {},
                            "lams": bench.lams, "command": bench.command, "environment": environment(),
@@ -647,8 +749,10 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
         rows = {"raw": {**raw_att, **utility_row(raw_u, None), **matrix_row(raw_att, b["raw"].get("matrix"))},
                 "kponly": attack_row(b["kponly"]["attack"]), "mean-image": attack_row(b["mean-image"]["attack"])}
         for lam, r in b["lams"].items():
-            att = attack_row(r["attack"])
-            rows[lam_name(lam)] = {"lambda": lam, **att, **utility_row(r["utility"], raw_u),
+            att, util = attack_row(r["attack"]), utility_row(r["utility"], raw_u)
+            seeds_row = (train_seed_row(att, util, r["train_seed_runs"], raw_u, bench.train_seeds,
+                                        bench.cfg.runtime.seed) if r.get("train_seed_runs") else {})
+            rows[lam_name(lam)] = {"lambda": lam, **att, **util, **seeds_row,
                                    **matrix_row(att, r.get("matrix")),
                                    "train_wall_s": r["train"].get("wall_s"),
                                    "adversary_val_ssim": _selected(r["train"]["stages"]["stage3_joint"]).get(
@@ -660,7 +764,7 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
             r = rows[lam_name(lam)]
             gap = raw_ssim - floor
             r["gap_closed_pct"] = 100.0 * (raw_ssim - r["ssim"]) / gap if gap > 0 else None
-            ci = paired_privacy(rows["raw"]["ssim_per_image"], r["ssim_per_image"], floors, bench.cfg.runtime.seed)
+            ci = paired_privacy(rows["raw"]["ssim_per_image"], _per_image(r), floors, bench.cfg.runtime.seed)
             r["ssim_diff_vs_raw"] = ci["diff"]
             g = ci["gap_closed"]["ci"]
             r["gap_closed_ci_pct"] = [100.0 * v for v in g] if g and gap > 0 else None
@@ -674,6 +778,11 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
         # the attack matrix (direct is already counted) and the SfM / localisation cells
         walls += [a.get("wall_s") or 0 for v in rows.values() for n, a in (v.get("attacks") or {}).items()
                   if n != "direct"]
+        # the further training seeds: their cells per λ, and their stages 1–2 once per seed
+        walls += [v.get("train_seed_compute_s") or 0 for v in rows.values()]
+        first = next(iter(b["lams"].values()), {})
+        walls += [run["train"]["stages"].get(k, {}).get("seconds", 0) for run in first.get("train_seed_runs") or []
+                  for k in ("stage1_utility", "stage2_inversion")]
         if "sfm" in b:
             walls += [m.get("wall_s") or 0 for sc in b["sfm"].values() for r in sc.values() for m in r.values()]
         total += sum(walls)

@@ -382,6 +382,16 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
     click.echo(f"wrote {len(seqs)} sequences ({sum(len(s) for s in seqs)} reference patches) to {out}")
 
 
+def _seed_list(option: str, text: str | None) -> list[int] | None:
+    """``0,1,2`` → ``[0, 1, 2]`` (None when not given); anything else is a usage error."""
+    if not text:
+        return None
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise click.UsageError(f"{option} takes comma-separated integers, e.g. {option} 0,1,2; got {text!r}") from None
+
+
 @cli.command()
 @image_split_options("train", "val", "test")
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
@@ -392,6 +402,9 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
               "(joint_stage.lam) and 10× it; cpu: 0,10,100]")
 @click.option("--seeds", default=None, help="attacker seeds for the headline cells (raw, keypoints only, the default "
               "λ), e.g. 0,1,2; extra seeds add cells to the same folder")
+@click.option("--train-seeds", default=None, help="training seeds for every λ, e.g. 0,1,2: each further seed trains "
+              "its own stages 1–2 and λ runs (cells lam_<λ>_train<s>/, one attacker each); λ rows report the mean "
+              "over the seeds, with intervals that resample them")
 @click.option("--sfm", "sfm_dir", default=None, type=click.Path(file_okay=False),
               help="SfM scenes (a scene, or a folder of them; gt_cameras/ adds localisation): SfM and localisation "
                    "rows for raw and every λ")
@@ -406,7 +419,7 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
 @click.option("--out", required=True, type=click.Path(file_okay=False))
 @config_options()
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
-          seeds, sfm_dir, attacks, faces_dir, jobs, out, cache, cfg: Config) -> None:
+          seeds, train_seeds, sfm_dir, attacks, faces_dir, jobs, out, cache, cfg: Config) -> None:
     """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
     from ninjadesc.bench import Bench, default_lams
 
@@ -426,10 +439,9 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
         w[name] = file
     base_list = [b.strip() for b in bases.split(",") if b.strip()]
     d = _dist_device(cfg)
-    seed_list = [int(x) for x in seeds.split(",") if x.strip()] if seeds else None
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
-              skip_bad_images, seed_list, sfm_dir, [a.strip() for a in attacks.split(",") if a.strip()],
-              _image_set(faces_dir) if faces_dir else None, jobs)
+              skip_bad_images, _seed_list("--seeds", seeds), sfm_dir, [a.strip() for a in attacks.split(",") if a.strip()],
+              _image_set(faces_dir) if faces_dir else None, jobs, _seed_list("--train-seeds", train_seeds))
     b.run()
     if d.is_main:
         click.echo((Path(out) / "report.md").read_text().split("## Trade-off")[0])

@@ -38,8 +38,9 @@ def _lam_keys(rows: dict[str, Any]) -> list[str]:
 
 
 def privacy_table(results: dict[str, Any]) -> list[list[str]]:
-    head = ["base", "descriptor", "seeds", "MAE ↓", "SSIM ↓", "SSIM 95 % CI", "PSNR ↓",
-            "share of the raw→floor SSIM gap closed [95 % CI]"]
+    several = len(results.get("train_seeds") or []) > 1  # a column of each training seed's SSIM
+    head = ["base", "descriptor", "seeds", *(["training seeds: SSIM"] if several else []), "MAE ↓", "SSIM ↓",
+            "SSIM 95 % CI", "PSNR ↓", "share of the raw→floor SSIM gap closed [95 % CI]"]
     rows = [head]
     for base, b in results["bases"].items():
         r = b["rows"]
@@ -52,7 +53,9 @@ def privacy_table(results: dict[str, Any]) -> list[list[str]]:
             gap = (f"{_f(x.get('gap_closed_pct'), '{:.0f}')} % {_ci(x.get('gap_closed_ci_pct'), '{:.0f}')}"
                    if k.startswith("lam_") else "")
             seeds = "–" if k == "mean-image" else str(len(x.get("seeds") or []))
-            rows.append([base, label, seeds, _f(x["mae"], "{:.4f}"), _f(x["ssim"]), _ci(x.get("ssim_ci")),
+            per_train = [", ".join(f"{s}: {v:.3f}" for s, v in zip(x["train_seeds"], x["ssim_per_train_seed"]))
+                         if x.get("train_seeds") else "–"] if several else []
+            rows.append([base, label, seeds, *per_train, _f(x["mae"], "{:.4f}"), _f(x["ssim"]), _ci(x.get("ssim_ci")),
                          _f(x["psnr"], "{:.2f}"), gap])
     return rows
 
@@ -247,6 +250,13 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
               f"{results['attack_seeds']} for raw, keypoints only and the default λ = {results['headline_lambda']:g}, "
               f"seed {results['seed']} elsewhere. Intervals: paired bootstrap over the test photos (10,000 "
               f"resamples, per-image SSIM averaged over seeds).")
+    ts = results.get("train_seeds") or [results["seed"]]
+    if len(ts) > 1:
+        budget += (f" Every λ trained under {len(ts)} training seeds {ts}: each λ row (privacy and utility) is the "
+                   f"mean over them, one attacker each beyond the extra attacker seeds above, which stay on "
+                   f"training seed {ts[0]}; its intervals resample the training seeds as well as the photos "
+                   f"(λs paired by seed); the attack matrix, SfM, faces and reconstructions are training "
+                   f"seed {ts[0]}'s.")
     head = head + " " + budget
     pt, ut, st = privacy_table(results), utility_table(results), sfm_table(results)
     wt, ft = worst_case_table(results), faces_table(results)
