@@ -200,6 +200,7 @@ def test_bench_training_seeds_add_cells_and_become_the_rows_mean(photo_sets, seq
     row = res["bases"]["sift"]["rows"]["lam_2"]
     assert row["train_seeds"] == [0, 3] and row["ssim_per_train_seed"] == [att0["ssim"], att3["ssim"]]
     assert row["ssim"] == pytest.approx((att0["ssim"] + att3["ssim"]) / 2)
+    assert row["attacks"]["direct"]["ssim"] == row["ssim"]  # the worst case starts from the row's mean
     by_seed = np.array([att0["per_image"]["ssim"], att3["per_image"]["ssim"]])
     assert row["ssim_per_image"] == pytest.approx(by_seed.mean(0).tolist())
     assert row["ssim_ci"] == pytest.approx(mean_ci(by_seed))

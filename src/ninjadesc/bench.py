@@ -273,11 +273,11 @@ class Bench:
         return self.cfg.with_overrides(over)
 
     def stages12_dir(self, base: str, train_seed: int | None = None) -> Path:
-        return self.out / base / ("stages12" + train_suffix(train_seed, self.seeds[0]))
+        return self.out / base / ("stages12" + train_suffix(train_seed, self.train_seeds[0]))
 
     def run_dir(self, base: str, lam: float, train_seed: int | None = None) -> Path:
-        """A λ's run folder: ``lam_<λ>`` under the config's training seed, ``lam_<λ>_train<s>`` under another."""
-        return self.out / base / (lam_name(lam) + train_suffix(train_seed, self.seeds[0]))
+        """A λ's run folder: ``lam_<λ>`` under the config's training seed (or None), ``lam_<λ>_train<s>`` under another."""
+        return self.out / base / (lam_name(lam) + train_suffix(train_seed, self.train_seeds[0]))
 
     def stages12(self, base: str, train_seed: int | None = None):
         """``(data, Θ, Φ, results)`` of the base's stages 1–2 (``OUT/<base>/stages12``, or
@@ -356,8 +356,10 @@ class Bench:
         return results
 
     def train_seed_runs(self, base: str, floor: float) -> dict[float, list[dict[str, Any]]]:
-        """Every λ's cells under the further training seeds: ``{λ: [{"train_seed", "train",
-        "attack": [metrics], "utility"}, …]}`` in ``train_seeds`` order (computed where missing)."""
+        """Every λ's cells under the further training seeds (``train_seeds[1:]``, in that order):
+        ``{λ: [{"train_seed", "train", "attack": [metrics], "utility"}, …]}``, computed where missing.
+        One attacker each, of the config's seed; the extra attacker seeds stay on the config's
+        training seed."""
         w = self.weights.get(base)
         out: dict[float, list[dict[str, Any]]] = {lam: [] for lam in self.lams}
         for ts in self.train_seeds[1:]:
@@ -455,7 +457,7 @@ class Bench:
                 tasks += [Task(key(run, f"attack_{n}"), "cell", ("attack", base, lam, None, n),
                                trained + kponly + (raw_direct,), 5) for n in self.matrix_names(lam)]
             for ts in self.train_seeds[1:]:  # each further training seed: its own stages 1–2 and λ runs
-                s12 = "stages12" + train_suffix(ts, self.seeds[0])
+                s12 = self.stages12_dir(base, ts).name
                 todo = self.lams_to_train(base, None, ts)
                 if todo:
                     tasks.append(Task(key(s12), "cell", ("stages12", base, None, None, "direct", ts), priority=0))
@@ -677,24 +679,31 @@ def attack_row(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def train_seed_row(att: dict[str, Any], util: dict[str, Any], runs: list[dict[str, Any]],
-                   raw_u: dict[str, Any] | None, train_seeds: list[int], seed: int = 0) -> dict[str, Any]:
+                   raw_u: dict[str, Any] | None, train_seeds: list[int]) -> dict[str, Any]:
     """A λ row over its training seeds: the config seed's :func:`attack_row` and :func:`utility_row`
     (``att``, ``util``) with the further seeds' cells (``runs``, from :meth:`Bench.train_seed_runs`).
-    SSIM, MAE, PSNR and every utility figure become means over the seeds; ``ssim_per_image`` the
-    per-image mean, ``ssim_per_image_by_train_seed`` the ``(S, n)`` values behind it and ``ssim_ci``
-    their two-way interval; the per-seed SSIM, MMA@3 and FPR95 are kept beside them."""
+    SSIM, MAE, PSNR and every utility figure become means over the seeds (None where a seed lacks
+    one); ``ssim_per_image`` the per-image mean, ``ssim_per_image_by_train_seed`` the ``(S, n)``
+    values behind it and ``ssim_ci`` their two-way interval; the per-seed SSIM, MMA@3 and FPR95 are
+    kept beside them. The attacker-seed keys (``seeds``, ``ssim_per_seed``, ``converged``,
+    ``wall_s``) and the training keys stay those of the config's training seed."""
     atts = [att, *(attack_row(r["attack"]) for r in runs)]
     utils = [util, *(utility_row(r["utility"], raw_u) for r in runs)]
     by_seed = np.array([a["ssim_per_image"] for a in atts])
     row: dict[str, Any] = {k: float(np.mean([a[k] for a in atts])) for k in ("mae", "ssim", "psnr")}
     row.update({"train_seeds": list(train_seeds), "ssim_per_train_seed": [a["ssim"] for a in atts],
                 "ssim_per_image_by_train_seed": by_seed.tolist(), "ssim_per_image": by_seed.mean(0).tolist(),
-                "ssim_ci": mean_ci(by_seed, seed), "converged_per_train_seed": [a["converged"] for a in atts]})
+                "ssim_ci": mean_ci(by_seed), "converged_per_train_seed": [a["converged"] for a in atts]})
     row["ssim_train_seed_range"] = [min(row["ssim_per_train_seed"]), max(row["ssim_per_train_seed"])]
+    def number(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+
     for k in util:
         vals = [u.get(k) for u in utils]
-        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals):
+        if all(map(number, vals)):
             row[k] = float(np.mean(vals))
+        elif number(util[k]):  # a seed without the figure: no mean rather than one seed's value
+            row[k] = None
     for k in ("mma@3", "fpr95"):
         row[f"{k}_per_train_seed"] = [u.get(k) for u in utils]
     # the further seeds' joint stages, attackers and utility (their stages 1–2 are counted per base)
@@ -750,10 +759,11 @@ def summarise(per_base: dict[str, Any], bench: Bench) -> dict[str, Any]:
                 "kponly": attack_row(b["kponly"]["attack"]), "mean-image": attack_row(b["mean-image"]["attack"])}
         for lam, r in b["lams"].items():
             att, util = attack_row(r["attack"]), utility_row(r["utility"], raw_u)
-            seeds_row = (train_seed_row(att, util, r["train_seed_runs"], raw_u, bench.train_seeds,
-                                        bench.cfg.runtime.seed) if r.get("train_seed_runs") else {})
+            seeds_row = (train_seed_row(att, util, r["train_seed_runs"], raw_u, bench.train_seeds)
+                         if r.get("train_seed_runs") else {})
+            # direct: the row's figures (the mean over training seeds); the matrix: the config seed's
             rows[lam_name(lam)] = {"lambda": lam, **att, **util, **seeds_row,
-                                   **matrix_row(att, r.get("matrix")),
+                                   **matrix_row({**att, **seeds_row}, r.get("matrix")),
                                    "train_wall_s": r["train"].get("wall_s"),
                                    "adversary_val_ssim": _selected(r["train"]["stages"]["stage3_joint"]).get(
                                        "val_adversary_ssim"),

@@ -402,9 +402,10 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
               "(joint_stage.lam) and 10× it; cpu: 0,10,100]")
 @click.option("--seeds", default=None, help="attacker seeds for the headline cells (raw, keypoints only, the default "
               "λ), e.g. 0,1,2; extra seeds add cells to the same folder")
-@click.option("--train-seeds", default=None, help="training seeds for every λ, e.g. 0,1,2: each further seed trains "
-              "its own stages 1–2 and λ runs (cells lam_<λ>_train<s>/, one attacker each); λ rows report the mean "
-              "over the seeds, with intervals that resample them")
+@click.option("--train-seeds", default=None, help="training seeds for every λ, e.g. 0,1,2 (the config's seed is "
+              "always the first): each further seed trains its own stages 1–2 and λ runs (cells "
+              "lam_<λ>_train<s>/, one attacker of the config's seed each); λ rows report the mean over the "
+              "training seeds, with intervals that resample the seeds as well as the test photos")
 @click.option("--sfm", "sfm_dir", default=None, type=click.Path(file_okay=False),
               help="SfM scenes (a scene, or a folder of them; gt_cameras/ adds localisation): SfM and localisation "
                    "rows for raw and every λ")

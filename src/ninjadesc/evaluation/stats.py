@@ -9,7 +9,8 @@ under test against the raw base and the descriptor-free floor:
 
 Per-image values of several attacker seeds are averaged first (the seeds' mean attacker), so the
 interval is over images; the spread between attacker seeds is reported beside it, not folded in.
-Percentile intervals from ``scipy.stats.bootstrap`` with a seeded RNG. Where raw is not above the
+Percentile intervals from ``scipy.stats.bootstrap`` with a seeded RNG (the two-way one below: the
+same percentile bootstrap, drawn with numpy). Where raw is not above the
 floor the gap is undefined (``None``); one image gives a value but no interval (``None``).
 
 **Training seeds.** A descriptor trained several times (one NinjaNet per training seed) comes as
@@ -18,9 +19,12 @@ and its interval resamples the runs as well as the images (a two-way percentile 
 resample draws S runs and n images with replacement), since a claim about the recipe has to hold
 for another training seed as much as for another photo. Every ``(S, n)`` sample in one call is
 resampled with the same runs, so rows trained from the same seeds (two λs sharing each seed's
-stages 1–2) stay paired by seed as they are by image. With few seeds the interval is rough (three
-seeds give ten distinct draws, and a bootstrap over S draws understates their spread by about
-(S − 1) / S): state the seed count beside it.
+stages 1–2) stay paired by seed as they are by image; an ``(n,)`` sample beside them (raw, the
+floors) is resampled over images only. Drawing both factors independently counts their
+interaction twice, so the interval leans wide; with few seeds it is rough the other way too (three
+seeds give ten distinct draws, and a bootstrap over S draws understates their variance by
+(S − 1) / S). State the seed count beside it. Pass training seeds only as ``(S, n)``: attacker
+seeds are averaged before, with :func:`seed_mean`.
 """
 
 from __future__ import annotations
@@ -79,8 +83,10 @@ def _two_way_ci(samples: tuple[np.ndarray, ...], statistic, seed: int, chunk: in
     ``(S, n)`` sample). None for one image, or where resamples leave the statistic undefined."""
     n = samples[0].shape[-1]
     runs = {s.shape[0] for s in samples if s.ndim == 2}
-    if len(runs) != 1:
+    if len(runs) > 1:
         raise ValueError("samples with several training seeds must all have the same number of them")
+    if not runs:
+        raise ValueError("the two-way bootstrap needs a sample with one row per training seed (S, n)")
     (n_runs,) = runs
     if n < 2:
         return None

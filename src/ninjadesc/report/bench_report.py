@@ -39,8 +39,8 @@ def _lam_keys(rows: dict[str, Any]) -> list[str]:
 
 def privacy_table(results: dict[str, Any]) -> list[list[str]]:
     several = len(results.get("train_seeds") or []) > 1  # a column of each training seed's SSIM
-    head = ["base", "descriptor", "seeds", *(["training seeds: SSIM"] if several else []), "MAE ↓", "SSIM ↓",
-            "SSIM 95 % CI", "PSNR ↓", "share of the raw→floor SSIM gap closed [95 % CI]"]
+    head = ["base", "descriptor", "attacker seeds", *(["training seeds: SSIM"] if several else []), "MAE ↓",
+            "SSIM ↓", "SSIM 95 % CI", "PSNR ↓", "share of the raw→floor SSIM gap closed [95 % CI]"]
     rows = [head]
     for base, b in results["bases"].items():
         r = b["rows"]
@@ -249,14 +249,15 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
               f"{a['lr']:g} ({a['lr_schedule']} schedule), every one trained from scratch with the same budget; seeds "
               f"{results['attack_seeds']} for raw, keypoints only and the default λ = {results['headline_lambda']:g}, "
               f"seed {results['seed']} elsewhere. Intervals: paired bootstrap over the test photos (10,000 "
-              f"resamples, per-image SSIM averaged over seeds).")
+              f"resamples, per-image SSIM averaged over attacker seeds).")
     ts = results.get("train_seeds") or [results["seed"]]
     if len(ts) > 1:
-        budget += (f" Every λ trained under {len(ts)} training seeds {ts}: each λ row (privacy and utility) is the "
-                   f"mean over them, one attacker each beyond the extra attacker seeds above, which stay on "
-                   f"training seed {ts[0]}; its intervals resample the training seeds as well as the photos "
-                   f"(λs paired by seed); the attack matrix, SfM, faces and reconstructions are training "
-                   f"seed {ts[0]}'s.")
+        budget += (f" Every λ was trained under {len(ts)} training seeds {ts}, and each λ row (privacy and "
+                   f"utility) is the mean over them: each further training seed's λ cells have one attacker "
+                   f"(seed {results['seed']}), the extra attacker seeds are on training seed {ts[0]} only. The λ "
+                   f"rows' intervals resample the training seeds as well as the photos (λs paired by seed). The "
+                   f"attack matrix (beside the direct mean), SfM, faces and reconstructions are training seed "
+                   f"{ts[0]}'s.")
     head = head + " " + budget
     pt, ut, st = privacy_table(results), utility_table(results), sfm_table(results)
     wt, ft = worst_case_table(results), faces_table(results)
