@@ -366,8 +366,8 @@ class Bench:
             train = self.train_lams(base, None, ts)
             for lam in self.lams:
                 run = self.run_dir(base, lam, ts)
+                self.attacks(str(run), w, run, self.seeds[:1], floor)
                 folder = run / attack_folder(self.seeds[0], self.seeds[0])
-                self.attack(str(run), w, folder, floor, self.seeds[0])
                 _record_floor(folder, floor)
                 out[lam].append({"train_seed": ts, "train": train[lam], "attack": [load_attack(folder)],
                                  "utility": self.utility(str(run), w, run / "utility")})
@@ -434,9 +434,6 @@ class Bench:
 
             raw_direct = key("raw", attack_folder(self.seeds[0], self.seeds[0]))
             kponly = tuple(key("kponly", attack_folder(s, self.seeds[0])) for s in self.seeds)
-            train_todo = self.lams_to_train(base)
-            if train_todo:
-                tasks.append(Task(key("stages12"), "cell", ("stages12", base), priority=0))
             for row in ("raw", "kponly"):
                 for s in self.seeds:
                     tasks.append(Task(key(row, attack_folder(s, self.seeds[0])), "cell", ("attack", base, row, s),
@@ -444,19 +441,10 @@ class Bench:
             tasks.append(Task(key("raw", "utility"), "cell", ("utility", base, "raw"), priority=4))
             tasks += [Task(key("raw", f"attack_{n}"), "cell", ("attack", base, "raw", None, n), priority=5)
                       for n in self.matrix_names("raw")]
-            for lam in self.lams:
-                run = lam_name(lam)
-                trained = ()
-                if lam in train_todo:
-                    tasks.append(Task(key(run), "cell", ("train", base, lam), (key("stages12"),), 1))
-                    trained = (key(run),)
-                for s in self.seeds_for(lam):
-                    tasks.append(Task(key(run, attack_folder(s, self.seeds[0])), "cell", ("attack", base, lam, s),
-                                      trained + kponly, 2))
-                tasks.append(Task(key(run, "utility"), "cell", ("utility", base, lam), trained, 4))
-                tasks += [Task(key(run, f"attack_{n}"), "cell", ("attack", base, lam, None, n),
-                               trained + kponly + (raw_direct,), 5) for n in self.matrix_names(lam)]
-            for ts in self.train_seeds[1:]:  # each further training seed: its own stages 1–2 and λ runs
+            # every training seed: its stages 1–2 and λ runs; the extra attacker seeds and the attack
+            # matrix only on the config's training seed
+            for ts in self.train_seeds:
+                primary = ts == self.train_seeds[0]
                 s12 = self.stages12_dir(base, ts).name
                 todo = self.lams_to_train(base, None, ts)
                 if todo:
@@ -467,10 +455,14 @@ class Bench:
                     if lam in todo:
                         tasks.append(Task(key(run), "cell", ("train", base, lam, None, "direct", ts), (key(s12),), 1))
                         trained = (key(run),)
-                    tasks.append(Task(key(run, "attack"), "cell", ("attack", base, lam, self.seeds[0], "direct", ts),
-                                      trained + kponly, 2))
+                    for s in (self.seeds_for(lam) if primary else self.seeds[:1]):
+                        tasks.append(Task(key(run, attack_folder(s, self.seeds[0])), "cell",
+                                          ("attack", base, lam, s, "direct", ts), trained + kponly, 2))
                     tasks.append(Task(key(run, "utility"), "cell", ("utility", base, lam, None, "direct", ts),
                                       trained, 4))
+                    if primary:
+                        tasks += [Task(key(run, f"attack_{n}"), "cell", ("attack", base, lam, None, n),
+                                       trained + kponly + (raw_direct,), 5) for n in self.matrix_names(lam)]
         return tasks
 
     def run_parallel(self) -> bool:
@@ -695,6 +687,7 @@ def train_seed_row(att: dict[str, Any], util: dict[str, Any], runs: list[dict[st
                 "ssim_per_image_by_train_seed": by_seed.tolist(), "ssim_per_image": by_seed.mean(0).tolist(),
                 "ssim_ci": mean_ci(by_seed), "converged_per_train_seed": [a["converged"] for a in atts]})
     row["ssim_train_seed_range"] = [min(row["ssim_per_train_seed"]), max(row["ssim_per_train_seed"])]
+
     def number(v) -> bool:
         return isinstance(v, (int, float)) and not isinstance(v, bool)
 
