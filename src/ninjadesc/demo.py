@@ -33,12 +33,14 @@ from ninjadesc.evaluation.stats import mean_ci, paired_privacy
 from ninjadesc.report.attacks import comparison_grid
 from ninjadesc.report.figures import match_figure
 from ninjadesc.training.train import main as train_main
-from ninjadesc.utils import environment, read_json, resolve_device, seed_everything, write_json
+from ninjadesc.utils import NinjaError, environment, read_json, resolve_device, seed_everything, write_json
 
 MIN_GAP = 0.02  # below this SSIM gap between raw and keypoints only, "gap closed" means nothing
 ATTACKS = (("raw", "attack_raw"), ("ninjadesc", "attack_ninjadesc"), ("kponly", "attack_kponly"))
 CROPS_PER_PHOTO = 24  # random training views per training photo: material for the attackers
 DATA_VERSION = 2  # of OUT/data: 2 = six held-out photos, random-crop training views, pairs with known homographies
+MARKER = ".ninjadesc-demo"  # in OUT: the folder is the demo's, so it may rewrite what is inside
+DATA_PARTS = ("train", "val", "test", "pairs")  # what the demo writes into OUT/data
 
 
 def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None,
@@ -48,6 +50,7 @@ def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None
     cfg = get_preset(preset).with_overrides(list(overrides or []))
     seed_everything(cfg.runtime.seed)
     d = DistInfo(0, 1, resolve_device(cfg.runtime.device))
+    claim_folder(out)
     _fresh_data(out / "data", cfg, crops_per_photo)
     folders = write_demo_images(out / "data", crops_per_photo, seed=cfg.runtime.seed)
     pairs_dir = write_demo_pairs(folders["test"], out / "data" / "pairs", cfg, cfg.runtime.seed)
@@ -106,15 +109,31 @@ def _matches(path: Path, seq, descriptors: dict[str, Descriptor], cfg) -> None:
     match_figure(panels, path)
 
 
+def claim_folder(out: Path) -> None:
+    """The demo writes (and rewrites) only a folder of its own: a new or empty one, or one an
+    earlier demo marked. Anything else is refused before a file is touched."""
+    if out.exists() and not out.is_dir():
+        raise NinjaError(f"--out {out} is a file; give the demo a folder (new or empty)")
+    ours = (out / MARKER).is_file() or (out / "data" / "manifest.json").is_file()  # the latter: older demos
+    if out.is_dir() and not ours and any(out.iterdir()):
+        raise NinjaError(f"--out {out} holds files the demo did not write; it would overwrite them. "
+                         f"Give a new or empty folder, e.g. --out ninjadesc-demo")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text("written by `ninjadesc demo`, which rewrites what is in this folder\n")
+
+
 def _fresh_data(folder: Path, cfg, crops_per_photo: int) -> None:
     """The demo's photo folders are written once and reused; a rerun with another seed, pair
-    settings or data version into the same OUT starts them afresh (they are generated, not yours)."""
+    settings or data version into the same OUT writes them afresh. Only the folders the demo
+    writes are removed (``DATA_PARTS``); anything else in ``folder`` stays."""
     want = {"version": DATA_VERSION, "seed": cfg.runtime.seed, "crops_per_photo": crops_per_photo,
             "match_max_side": cfg.images.match_max_side,
             "pairs": cfg.to_dict()["pairs"]}
     manifest = folder / "manifest.json"
-    if folder.exists() and (not manifest.is_file() or read_json(manifest) != want):
-        shutil.rmtree(folder)
+    if not manifest.is_file() or read_json(manifest) != want:
+        for part in DATA_PARTS:
+            if (folder / part).is_dir():
+                shutil.rmtree(folder / part)
     folder.mkdir(parents=True, exist_ok=True)
     write_json(manifest, want)
 
