@@ -10,7 +10,7 @@ from skimage.metrics import peak_signal_noise_ratio, structural_similarity
 from ninjadesc.cli import cli
 from ninjadesc.data.images import ImageSet, image_set
 from ninjadesc.engine import DistInfo
-from ninjadesc.evaluation.attack import check_disjoint, nn_lookup, run_attack
+from ninjadesc.evaluation.attack import check_disjoint, load_figure, nn_lookup, run_attack
 from ninjadesc.evaluation.image_metrics import batch_metrics, image_metrics, summarise
 from ninjadesc.evaluation.spec import constant_descriptor, resolve
 from ninjadesc.utils import NinjaError
@@ -168,27 +168,50 @@ def test_database_attack_modes_end_to_end(mode, ninja_run, splits, tiny_cfg, tmp
 
 def test_adaptive_attack_starts_from_the_co_trained_adversary(ninja_run, splits, tiny_cfg, tmp_path):
     from ninjadesc.engine import load_weights
-    from ninjadesc.evaluation.attack import co_trained_adversary
-    from ninjadesc.inverter import InversionBudget
+    from ninjadesc.inverter import InversionBudget, predict
     from ninjadesc.models.inversion import build_inversion
+    from ninjadesc.utils import amp_dtype
 
-    phi, budget = co_trained_adversary(ninja_run, InversionBudget.attack(tiny_cfg))
-    ref = build_inversion(budget.arch, 128, budget.widths, False)
+    desc = resolve(str(ninja_run))
+    # zero steps: the attacker is Φ as the run saved it, so it reconstructs exactly as Φ does
+    m0 = run_attack(tiny_cfg, desc, splits["train"], splits["val"], splits["test"], tmp_path / "a0", DistInfo(),
+                    mode="adaptive", steps=0)
+    assert m0["mode"] == "adaptive" and m0["steps"] == 0 and m0["initialised_from"].endswith("inversion.safetensors")
+    run_cfg = tiny_cfg.load(ninja_run / "config.yaml")
+    ref = build_inversion(run_cfg.inversion.arch, 128, list(run_cfg.inversion.widths), False)
     load_weights(ninja_run / "inversion.safetensors", {"phi": ref})
-    for (k, a), (_, b) in zip(phi.state_dict().items(), ref.state_dict().items()):
-        assert torch.equal(a, b), k
-    assert budget.steps == tiny_cfg.attack.steps  # the fresh attacker's budget
-    # fine-tuned from Φ, not from a fresh network of the same seed: another attacker
-    m = run_attack(tiny_cfg, resolve(str(ninja_run)), splits["train"], splits["val"], splits["test"], tmp_path / "a",
-                   DistInfo(), mode="adaptive")
-    assert m["mode"] == "adaptive" and m["initialised_from"].endswith("inversion.safetensors")
-    assert m["steps"] == tiny_cfg.attack.steps and 0 <= m["ssim"] <= 1
-    d = run_attack(tiny_cfg, resolve(str(ninja_run)), splits["train"], splits["val"], splits["test"], tmp_path / "d",
-                   DistInfo(), mode="direct")
-    assert m["ssim"] != d["ssim"]
+    te = desc.samples(splits["test"], tiny_cfg, False, None, False, "test")
+    want = predict(ref, te, 4, torch.device("cpu"), amp_dtype(tiny_cfg.runtime.amp, torch.device("cpu")))
+    assert m0["per_image"]["ssim"] == pytest.approx(batch_metrics(want, te.images)["ssim"], abs=1e-4)
+    got = load_figure(tmp_path / "a0")  # the reconstructions the attack kept, image by image
+    n = got["preds"][0].shape[0]
+    assert n > 0 and torch.allclose(got["preds"][0], want[:n], atol=1e-3)
+    # a fresh network of the same seed and zero steps reconstructs otherwise: the start really is Φ
+    run_attack(tiny_cfg, desc, splits["train"], splits["val"], splits["test"], tmp_path / "d0", DistInfo(),
+               mode="direct", steps=0)
+    assert (load_figure(tmp_path / "d0")["preds"][0] - want[:n]).abs().max() > 5e-3  # ≥ 5× the match above
+    # with the fresh attacker's budget it trains on from there
+    m = run_attack(tiny_cfg, desc, splits["train"], splits["val"], splits["test"], tmp_path / "a", DistInfo(),
+                   mode="adaptive")
+    assert m["steps"] == tiny_cfg.attack.steps and m["per_image"]["ssim"] != m0["per_image"]["ssim"]
+    assert m["arch"] == run_cfg.inversion.arch
     with pytest.raises(NinjaError, match="co-trained adversary"):
         run_attack(tiny_cfg, resolve("raw:sift"), splits["train"], splits["val"], splits["test"], tmp_path / "x",
                    DistInfo(), mode="adaptive")
+    with pytest.raises(NinjaError, match="drop --arch uresnet"):  # never a silent swap of the architecture
+        run_attack(tiny_cfg, desc, splits["train"], splits["val"], splits["test"], tmp_path / "y", DistInfo(),
+                   mode="adaptive", arch="uresnet")
+    assert InversionBudget.attack(tiny_cfg).steps == tiny_cfg.attack.steps
+
+
+@pytest.mark.parametrize("mode", ["direct", "adaptive", "nn"])
+def test_attacks_refuse_test_photos_the_run_trained_on(mode, ninja_run, splits, tiny_cfg, tmp_path):
+    """The run's training photos as the attack's test set: its Φ (and Θ) saw them."""
+    seen = ImageSet(splits["train"].names[:2], splits["train"].paths[:2])
+    with pytest.raises(NinjaError, match="were among the train photos"):
+        run_attack(tiny_cfg, resolve(str(ninja_run)), splits["test"], splits["val"], seen, tmp_path, DistInfo(),
+                   mode=mode)
+    assert json.loads((ninja_run / "photos.json").read_text())["train"] == splits["train"].by_content()
 
 
 def test_oracle_pick_is_the_closest_candidate_brute_force():

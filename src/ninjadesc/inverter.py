@@ -42,7 +42,9 @@ class InversionBudget:
     @classmethod
     def attack(cls, cfg: Config, arch: str | None = None, steps: int | None = None) -> InversionBudget:
         a = cfg.attack
-        return cls(arch or a.arch, list(a.widths), a.lr, a.batch, steps or a.steps, a.val_every, a.lr_schedule)
+        # steps=0 scores the initial network as it is (an adaptive attacker's starting point)
+        return cls(arch or a.arch, list(a.widths), a.lr, a.batch, a.steps if steps is None else steps, a.val_every,
+                   a.lr_schedule)
 
     @classmethod
     def stage2(cls, cfg: Config) -> InversionBudget:

@@ -149,6 +149,9 @@ def downsample_to(img: torch.Tensor, side: int) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------- image sets
+RUN_PHOTOS = "photos.json"  # in a training run folder: {"train"|"val": {content SHA-1: name}}
+
+
 @dataclass
 class ImageSet:
     """Named images of one split: names are paths relative to the folder they came from."""
@@ -168,6 +171,10 @@ class ImageSet:
             except OSError as e:
                 raise NinjaError(f"cannot read {p}: {e}") from e
         return out
+
+    def by_content(self) -> dict[str, str]:
+        """``{content SHA-1: name}``: what overlap checks between sets compare (names may differ)."""
+        return dict(zip(self.content_hashes(), self.names))
 
     def fingerprint(self) -> str:
         """One digest of the set's content, independent of file names and order: two folders holding

@@ -35,7 +35,7 @@ import torch.nn as nn
 
 from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
-from ninjadesc.data.images import ImageSet
+from ninjadesc.data.images import RUN_PHOTOS, ImageSet
 from ninjadesc.engine import DistInfo, load_weights, save_weights
 from ninjadesc.evaluation.image_metrics import batch_metrics, summarise
 from ninjadesc.evaluation.spec import Descriptor
@@ -65,19 +65,33 @@ def co_trained_adversary(run: Path, budget: InversionBudget) -> tuple[nn.Module,
 
 
 # --------------------------------------------------------------------------- split hygiene
-def image_fingerprints(images: ImageSet) -> dict[str, str]:
-    return dict(zip(images.content_hashes(), images.names))
-
-
 def check_disjoint(train: ImageSet, val: ImageSet, test: ImageSet) -> None:
     """The attacker must never see a test (or validation) image while training."""
-    fp = {k: image_fingerprints(s) for k, s in (("train", train), ("val", val), ("test", test))}
+    fp = {k: s.by_content() for k, s in (("train", train), ("val", val), ("test", test))}
     for a, b in (("train", "test"), ("train", "val"), ("val", "test")):
         shared = set(fp[a]) & set(fp[b])
         if shared:
             ex = fp[b][next(iter(shared))]
             raise NinjaError(f"{len(shared)} image(s) appear in both the {a} and {b} sets (e.g. {ex!r}); "
                              f"attack splits must be disjoint")
+
+
+def check_run_photos(run: Path, test: ImageSet) -> None:
+    """A NinjaNet (and its co-trained Φ) must never have trained on the photos it is tested on:
+    Θ conceals best on what it saw, and an adaptive attacker would start from a Φ that saw them."""
+    file = Path(run) / RUN_PHOTOS
+    if not file.is_file():
+        log.warning("%s has no %s (trained by an older version): cannot check that its training photos are "
+                    "not among the test photos", run, RUN_PHOTOS)
+        return
+    seen = read_json(file)
+    test_fp = test.by_content()
+    for split in ("train", "val"):
+        shared = set(seen.get(split, {})) & set(test_fp)
+        if shared:
+            ex = test_fp[next(iter(shared))]
+            raise NinjaError(f"{len(shared)} test photo(s) were among the {split} photos of {run} (e.g. {ex!r}): "
+                             f"attack it on photos its training never saw")
 
 
 def provenance(descriptor: Descriptor, cfg: Config, train: ImageSet, val: ImageSet,
@@ -140,8 +154,12 @@ def oracle_pick(nbrs: torch.Tensor, db_base: torch.Tensor, true_base: torch.Tens
 
 
 # --------------------------------------------------------------------------- the command
-def mean_image(train: SampleSet) -> torch.Tensor:
-    return train.images.mean(0)
+def mean_image(train: ImageSet, cfg: Config, skip_bad: bool = False) -> torch.Tensor:
+    """The mean of the training photos ``(3, S, S)`` as the attackers see them (flipped copies
+    included where ``images.flip`` is on): the descriptor-free attack that needs no keypoints."""
+    from ninjadesc.features.samples import prepare_targets
+
+    return prepare_targets(train, cfg, cfg.images.flip, skip_bad)[0].mean(0)
 
 
 def _figure(out: Path, test: SampleSet, columns: list[tuple[str, torch.Tensor]], per_image: list[dict],
@@ -200,6 +218,8 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
     if d.is_main:
         cfg.save(out / "config.yaml")
     check_disjoint(train_images, val_images, test_images)
+    if descriptor.kind == "run":
+        check_run_photos(descriptor.run, test_images)
     t0 = time.perf_counter()
     budget = InversionBudget.attack(cfg, arch, steps)
     flips = cfg.images.flip
@@ -209,7 +229,7 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
     if mode == "direct" and descriptor.kind == "mean-image":
         from ninjadesc.features.samples import prepare_targets
 
-        mean = prepare_targets(train_images, cfg, flips, skip_bad)[0].mean(0)
+        mean = mean_image(train_images, cfg, skip_bad)
         targets, kept = prepare_targets(test_images, cfg, False, skip_bad)
         n = targets.shape[0]
         k = cfg.keypoints.max_keypoints
@@ -225,7 +245,14 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         if mode == "adaptive":
             if descriptor.kind != "run":
                 raise NinjaError(f"--mode adaptive starts from a run's co-trained adversary; got {descriptor.spec}")
-            phi0, budget = co_trained_adversary(descriptor.run, budget)
+            phi0, co_budget = co_trained_adversary(descriptor.run, budget)
+            if arch is not None and arch != co_budget.arch:
+                raise NinjaError(f"--mode adaptive fine-tunes the co-trained adversary of {descriptor.run}, a "
+                                 f"{co_budget.arch}; drop --arch {arch} (or pass --arch {co_budget.arch})")
+            if co_budget.widths != budget.widths:
+                log.info("adaptive: the attacker is the run's co-trained %s (widths %s), not the preset's (%s)",
+                         co_budget.arch, co_budget.widths, budget.widths)
+            budget = co_budget
             meta["initialised_from"] = str(descriptor.run / "inversion.safetensors")
         tr = descriptor.samples(train_images, cfg, flips, cache_dir, skip_bad, "train")
         va = descriptor.samples(val_images, cfg, False, cache_dir, skip_bad, "val")

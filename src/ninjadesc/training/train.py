@@ -28,7 +28,7 @@ import torch.nn as nn
 
 from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config, config_difference
-from ninjadesc.data.images import ImageSet
+from ninjadesc.data.images import RUN_PHOTOS, ImageSet
 from ninjadesc.engine import DistInfo, load_weights, save_weights
 from ninjadesc.inverter import recon_loss_from_config
 from ninjadesc.features.descriptors import BaseDescriptor, build_base
@@ -181,6 +181,8 @@ def main(cfg: Config, train_images: ImageSet, val_images: ImageSet, out: str | P
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(out / "config.yaml")
     data = prepare(cfg, train_images, val_images, d, cache_dir, skip_bad)
+    if d.is_main:  # which photos Θ and Φ saw, so that attacks can refuse to test on them
+        write_json(out / RUN_PHOTOS, {"train": train_images.by_content(), "val": val_images.by_content()})
     if stages_from is None:
         ninja, phi, results = train_stages_12(data, out, d, resume)
     else:
