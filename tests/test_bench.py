@@ -56,6 +56,20 @@ def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tm
     assert r.exit_code == 0, r.output
     assert "nothing recomputed" in r.output
     assert before == {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}
+    # per-image figures pair photos by name: a cell scored on other photos (here another order) is
+    # stale, and it alone is recomputed
+    f = out / "sift" / "lam_2" / "attack_seed1" / "metrics.json"
+    m = json.loads(f.read_text())
+    names = m["per_image"]["names"]
+    m["per_image"]["names"] = names[::-1]
+    f.write_text(json.dumps(m))
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    assert "(seed 1) is stale (scored on 3 test photos, not the 3 of --test-images)" in caplog.text
+    assert json.loads(f.read_text())["per_image"]["names"] == names
+    others = {p: t for p, t in before.items() if "lam_2/attack_seed1" not in p.as_posix()}
+    assert others == {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")
+                      if "lam_2/attack_seed1" not in p.as_posix()}
     # a changed attacker budget makes every attack cell stale, and nothing else
     nets = {p: p.stat().st_mtime_ns for p in out.rglob("ninjanet.safetensors")}
     utility = (out / "sift" / "lam_2" / "utility" / "metrics.json").stat().st_mtime_ns
@@ -102,20 +116,52 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
     assert set(rows["raw"]["attacks"]) == {"direct", "long"}  # the others need a NinjaDesc run
     assert set(rows["lam_1"]["attacks"]) == {"direct", "long", "adaptive", "inverse-mlp", "nn"}
     for k in ("raw", "lam_1"):
-        wc = rows[k]["worst_case"]
-        assert wc["ssim"] == max(a["ssim"] for a in rows[k]["attacks"].values())
-        assert rows[k]["attacks"][wc["attack"]]["ssim"] == wc["ssim"]
-        assert all({"ssim", "psnr", "mae"} <= set(a) for a in rows[k]["attacks"].values())
+        # every attack's figures are its own cell's, and the worst case is the cell with the highest SSIM
+        cells = {n: out / "sift" / k / ("attack" if n == "direct" else f"attack_{n}") for n in rows[k]["attacks"]}
+        measured = {n: json.loads((f / "metrics.json").read_text()) for n, f in cells.items()}
+        for n, m in measured.items():
+            assert {f: rows[k]["attacks"][n][f] for f in ("ssim", "psnr", "mae")} == \
+                {f: m[f] for f in ("ssim", "psnr", "mae")}, (k, n)
+        worst = max(measured, key=lambda n: measured[n]["ssim"])
+        assert rows[k]["worst_case"] == {"ssim": measured[worst]["ssim"], "attack": worst}, k
+        assert rows[k]["ssim"] == measured["direct"]["ssim"]  # the row's own figure stays the direct attack's
     matrix_s = sum(a["wall_s"] for k in ("raw", "lam_1") for n, a in rows[k]["attacks"].items() if n != "direct")
     assert res["bases"]["sift"]["compute_s"] > matrix_s > 0  # the matrix's compute is counted
     long = json.loads((out / "sift" / "lam_1" / "attack_long" / "metrics.json").read_text())
     assert long["steps"] == 4 * res["config"]["attack"]["steps"]
     assert json.loads((out / "sift" / "lam_1" / "attack_adaptive" / "metrics.json").read_text())["mode"] == "adaptive"
     assert set(res["faces"]) == {"original", "raw:sift", "sift lam_1", "kponly:sift", "mean-image"}
-    assert res["faces"]["original"]["face_detect_rate"] == 1.0 and res["faces"]["original"]["n_images"] == 2
-    for v in res["faces"].values():
-        assert v["face_detect_rate"] is None or 0 <= v["face_detect_rate"] <= 1
-        assert 0 <= v["ssim"] <= 1
+    assert res["faces"]["original"] == {"face_detect_rate": 1.0, "ssim": 1.0, "n_images": 2}
+    # each row's figures are those of its own attacker (or the mean training photo) on the face photos
+    import numpy as np
+    import torch
+
+    from ninjadesc.data.images import image_set
+    from ninjadesc.evaluation.attack import mean_image
+    from ninjadesc.evaluation.faces import FaceDetector, detection_rate, load_attacker
+    from ninjadesc.evaluation.image_metrics import batch_metrics
+    from ninjadesc.evaluation.spec import resolve
+    from ninjadesc.inverter import predict
+    from ninjadesc.utils import amp_dtype
+
+    cfg = Config.load(out / "sift" / "raw" / "attack" / "config.yaml")
+    photos = image_set(faces)
+    detector = FaceDetector()
+    for key, spec, cell in (("raw:sift", "raw:sift", out / "sift" / "raw" / "attack"),
+                            ("sift lam_1", str(out / "sift" / "lam_1"), out / "sift" / "lam_1" / "attack"),
+                            ("kponly:sift", "kponly:sift", out / "sift" / "kponly" / "attack"), ("mean-image", None, None)):
+        if spec is None:
+            s = resolve("raw:sift", None).samples(photos, cfg, False)
+            pred = mean_image(image_set(photo_sets["train"]), cfg).expand_as(s.images)
+        else:
+            s = resolve(spec, None).samples(photos, cfg, False)
+            cpu = torch.device("cpu")
+            pred = predict(load_attacker(cell), s, cfg.attack.batch, cpu, amp_dtype(cfg.runtime.amp, cpu))
+        det = detection_rate(detector, s.images, pred)
+        got = res["faces"][key]
+        assert got["n_images"] == 2 and got["n_with_face"] == det["n_with_face"] == 2, key
+        assert got["face_detect_rate"] == pytest.approx(sum(det["found"]) / 2), key
+        assert got["ssim"] == pytest.approx(float(np.mean(batch_metrics(pred, s.images)["ssim"])), abs=1e-6), key
     assert (out / "faces.png").stat().st_size > 1000
     md = (out / "report.md").read_text()
     assert "## Worst case over the attacks" in md and "## Faces" in md
@@ -252,3 +298,168 @@ class _Worker:
         from ninjadesc.utils import NinjaError
 
         raise NinjaError("no photos")
+
+
+def test_retire_deletes_only_a_stale_cell_the_bench_wrote(tmp_path):
+    """A stale cell moves to <cell>.stale; an older .stale is deleted only when it is a cell folder
+    inside the bench's own --out: anything else of that name is the user's, and is refused, intact."""
+    from ninjadesc.bench.cells import retire
+    from ninjadesc.utils import NinjaError
+
+    root = tmp_path / "b"
+
+    def cell(name="attack", where=None):
+        c = (where or root / "sift" / "raw") / name
+        c.mkdir(parents=True)
+        (c / "config.yaml").write_text("new")
+        (c / "metrics.json").write_text("{}")
+        return c
+
+    c = cell()
+    old = c.with_name("attack.stale")
+    old.mkdir()
+    (old / "config.yaml").write_text("old")
+    (old / "attacker.safetensors").write_text("old weights")
+    retire(c, root)  # the bench's older stale cell is replaced
+    assert not c.exists() and (old / "config.yaml").read_text() == "new" and (old / "metrics.json").is_file()
+    assert not (old / "attacker.safetensors").exists()
+    retire(root / "sift" / "raw" / "missing", root)  # nothing to move: nothing happens
+
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "config.yaml").write_text("mine")
+    cases = {"a file": lambda p: p.write_text("my notes"),
+             "a folder without config.yaml": lambda p: (p.mkdir(), (p / "thesis.tex").write_text("mine")),
+             "a link to the user's folder": lambda p: p.symlink_to(user, target_is_directory=True)}
+    for i, (what, make) in enumerate(cases.items()):
+        c = cell(f"utility{i}")
+        make(c.with_name(c.name + ".stale"))
+        with pytest.raises(NinjaError, match="will not delete it: move it out of the way"):
+            retire(c, root)
+        assert (c / "metrics.json").is_file(), what  # the stale cell stays where it was
+    assert (root / "sift" / "raw" / "utility0.stale").read_text() == "my notes"
+    assert (root / "sift" / "raw" / "utility1.stale" / "thesis.tex").is_file()
+    assert (user / "config.yaml").read_text() == "mine"
+    # a cell-like folder outside the bench's --out is not the bench's either
+    c = cell("attack", tmp_path / "elsewhere")
+    cell("attack.stale", tmp_path / "elsewhere")
+    with pytest.raises(NinjaError, match="not inside the bench's folder"):
+        retire(c, root)
+    assert (tmp_path / "elsewhere" / "attack.stale" / "metrics.json").is_file()
+
+
+def _cells(photo_sets, sequences, tmp_path, **kw):
+    from ninjadesc.bench.cells import Cells
+    from ninjadesc.data.images import image_set
+    from ninjadesc.engine import DistInfo
+
+    images = {k: image_set(photo_sets[k]) for k in ("train", "val", "test")}
+    return Cells(load_config("tiny"), images, sequences, ["sift"], {}, [1.0], tmp_path / "b", DistInfo(), **kw)
+
+
+def test_sfm_cells_are_stale_under_other_keypoint_settings(photo_sets, sequences, tmp_path, monkeypatch):
+    """SfM detects DoG keypoints with the keypoint settings: a finished SfM cell measured under
+    another DoG threshold is recomputed; one under another attacker budget is not."""
+    import ninjadesc.sfm.reconstruct as reconstruct
+    from ninjadesc import PROTOCOL_VERSION
+
+    calls = []
+
+    def fake_sfm(cfg, scene, spec, out, gt, pairs, weights):
+        calls.append(cfg.keypoints.dog_threshold)
+        (out / "metrics.json").write_text(json.dumps({"protocol": PROTOCOL_VERSION, "n_images": 2}))
+
+    monkeypatch.setattr(reconstruct, "run_sfm", fake_sfm)
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    b = _cells(photo_sets, sequences, tmp_path)
+    b.scene("sfm", "sift", "raw", scene)
+    b.scene("sfm", "sift", "raw", scene)  # finished: reused
+    assert len(calls) == 1
+    b.cfg = b.cfg.with_overrides({"attack.steps": 7})
+    b.scene("sfm", "sift", "raw", scene)
+    assert len(calls) == 1
+    b.cfg = b.cfg.with_overrides({"keypoints.dog_threshold": 0.02})
+    b.scene("sfm", "sift", "raw", scene)
+    assert calls == [load_config("tiny").keypoints.dog_threshold, 0.02]
+    assert (tmp_path / "b" / "sift" / "raw" / "sfm" / "scene.stale" / "metrics.json").is_file()
+
+
+def test_attack_cells_and_rows_pair_photos_by_name(photo_sets, sequences, tmp_path):
+    """An attack cell scored on other test photos is stale, and cells whose photos differ are never
+    paired by position when read back."""
+    from ninjadesc import PROTOCOL_VERSION
+    from ninjadesc.bench.summary import _Photos
+    from ninjadesc.utils import NinjaError
+
+    b = _cells(photo_sets, sequences, tmp_path)
+    names = b.images["test"].names
+    assert b._same_test_photos({"per_image": {"names": names}}) is None
+    assert "not the 3 of --test-images" in b._same_test_photos({"per_image": {"names": names[::-1]}})
+    assert "'other.png' is not one of them" in b._same_test_photos({"per_image": {"names": [*names[:2], "other.png"]}})
+    # with --skip-bad-images a cell may lack the photos that could not be read, but no more
+    b.skip_bad = True
+    assert b._same_test_photos({"per_image": {"names": names[:2]}}) is None
+    assert b._same_test_photos({"per_image": {"names": [*names[:2], "other.png"]}}) is not None
+
+    photos = _Photos()
+    for i, order in enumerate((names, names, names[::-1])):
+        f = tmp_path / f"cell{i}"
+        f.mkdir()
+        (f / "metrics.json").write_text(json.dumps({"protocol": PROTOCOL_VERSION, "ssim": 0.5,
+                                                    "per_image": {"names": order, "ssim": [0.5] * 3}}))
+    photos.load(tmp_path / "cell0")
+    photos.load(tmp_path / "cell1")
+    with pytest.raises(NinjaError, match=r"cell2 scored other test photos than .*cell0 \(photo 1 is"):
+        photos.load(tmp_path / "cell2")
+
+
+def test_sfm_scenes_include_nested_image_folders(tmp_path):
+    """--sfm finds every scene whose image list is not empty, nested folders included."""
+    from ninjadesc.bench.inputs import sfm_scenes
+    from ninjadesc.utils import NinjaError
+
+    def touch(p):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"")
+
+    root = tmp_path / "scenes"
+    touch(root / "a" / "images" / "cam0" / "0001.jpg")  # images/ with a folder per camera
+    touch(root / "b" / "cam1" / "0001.png")  # no images/, nested
+    touch(root / "c" / "0001.jpg")
+    touch(root / "empty" / "notes.txt")
+    assert [s.name for s in sfm_scenes(root)] == ["a", "b", "c"]
+    assert sfm_scenes(root / "a") == [root / "a"] and sfm_scenes(root / "c") == [root / "c"]
+    with pytest.raises(NinjaError, match="holds no scene"):
+        sfm_scenes(root / "empty")
+
+
+def test_bench_checks_every_input_before_the_first_cell(photo_sets, sequences, tmp_path):
+    """Bad weights, a base's missing weight file, face photos among the training photos and a scene
+    without ground truth for every image are refused with one line, before any cell is computed."""
+    out = tmp_path / "b"
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--lams", "1.0",
+            "--preset", "tiny", "--out", str(out)]
+    scene = tmp_path / "scene"
+    (scene / "images").mkdir(parents=True)
+    (scene / "gt_cameras").mkdir()
+    for name in ("coffee.png", "chelsea.png", "rocket.png"):
+        shutil.copy(photo_sets["test"] / name, scene / "images" / name)
+    from PIL import Image
+
+    w, h = Image.open(scene / "images" / "coffee.png").size  # one valid camera; the other images have none
+    (scene / "gt_cameras" / "coffee.png.camera").write_text(f"100 0 {w / 2}\n0 100 {h / 2}\n0 0 1\n0 0 0\n1 0 0\n"
+                                                             f"0 1 0\n0 0 1\n0 0 0\n{w} {h}\n")
+    cases = [
+        (["--weights", "hardtfeat"], "--weights takes NAME=FILE, e.g. --weights hardtfeat=HardTFeat.pth"),
+        (["--weights", "=w.pth"], "--weights takes NAME=FILE"),
+        (["--weights", "hardtfeat=w.pth"], "--weights names 'hardtfeat', which is not one of --bases sift"),
+        (["--bases", "sift,hardtfeat"], "--bases hardtfeat: base 'hardtfeat' has no public download; pass its weight file with --weights hardtfeat=FILE"),
+        (["--faces", str(photo_sets["train"])], "appear in both the train and test sets"),
+        (["--sfm", str(scene)], "localisation needs ground truth for every image"),
+    ]
+    for extra, message in cases:
+        r = CliRunner().invoke(cli, [*args, *extra])
+        assert r.exit_code == 2 and message in r.output, (extra, r.output)
+        assert "Traceback" not in r.output and not out.exists(), extra

@@ -382,6 +382,20 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
     click.echo(f"wrote {len(seqs)} sequences ({sum(len(s) for s in seqs)} reference patches) to {out}")
 
 
+def _name_files(option: str, items: tuple[str, ...] | list[str]) -> dict[str, str]:
+    """``NAME=FILE`` items (a repeatable option) → ``{NAME: FILE}``; a malformed or repeated NAME is a usage error."""
+    out: dict[str, str] = {}
+    for item in items:
+        name, sep, file = item.partition("=")
+        name, file = name.strip(), file.strip()
+        if not sep or not name or not file:
+            raise click.UsageError(f"{option} takes NAME=FILE, e.g. {option} hardtfeat=HardTFeat.pth; got {item!r}")
+        if name in out:
+            raise click.UsageError(f"{option} names {name!r} twice ({out[name]} and {file}); give one file per name")
+        out[name] = file
+    return out
+
+
 def _seed_list(option: str, text: str | None) -> list[int] | None:
     """``0,1,2`` → ``[0, 1, 2]`` (None when not given); anything else is a usage error."""
     if not text:
@@ -396,16 +410,18 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
 @image_split_options("train", "val", "test")
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences for the utility rows (repeatable)")
-@click.option("--bases", default="sift,hardtfeat", show_default=True, help="comma-separated base descriptors")
+@click.option("--bases", default="sift", show_default=True,
+              help="comma-separated base descriptors (hardtfeat needs --weights hardtfeat=FILE)")
 @click.option("--weights", "weights", multiple=True, metavar="NAME=FILE", help="weight file of a base (repeatable)")
 @click.option("--lams", default=None, help="comma-separated λ values [default: 0, the preset's λ "
               "(joint_stage.lam) and 10× it; cpu: 0,10,100]")
 @click.option("--seeds", default=None, help="attacker seeds for the headline cells (raw, keypoints only, the default "
-              "λ), e.g. 0,1,2; extra seeds add cells to the same folder")
-@click.option("--train-seeds", default=None, help="training seeds for every λ, e.g. 0,1,2 (the config's seed is "
-              "always the first): each further seed trains its own stages 1–2 and λ runs (cells "
-              "lam_<λ>_train<s>/, one attacker of the config's seed each); λ rows report the mean over the "
-              "training seeds, with intervals that resample the seeds as well as the test photos")
+              "λ), e.g. 0,1,2; the config's seed (runtime.seed) is always included; extra seeds add cells to the "
+              "same folder")
+@click.option("--train-seeds", default=None, help="training seeds for every λ, e.g. 0,1,2; the config's seed "
+              "(runtime.seed) is always included, as the first: each further seed trains its own stages 1–2 and "
+              "λ runs (cells lam_<λ>_train<s>/, one attacker of the config's seed each); λ rows report the mean "
+              "over the training seeds, with intervals that resample the seeds as well as the test photos")
 @click.option("--sfm", "sfm_dir", default=None, type=click.Path(file_okay=False),
               help="SfM scenes (a scene, or a folder of them; gt_cameras/ adds localisation): SfM and localisation "
                    "rows for raw and every λ")
@@ -432,12 +448,7 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
         raise click.UsageError("--lams needs at least one λ value, e.g. --lams 0,10,100")
     sets = resolve_images(cfg, ("train", "val", "test"), images_all, split,
                           {"train": train_images, "val": val_images, "test": test_images})
-    w = {}
-    for item in weights:
-        name, sep, file = item.partition("=")
-        if not sep:
-            raise click.UsageError(f"--weights takes NAME=FILE, got {item!r}")
-        w[name] = file
+    w = _name_files("--weights", weights)
     base_list = [b.strip() for b in bases.split(",") if b.strip()]
     d = _dist_device(cfg)
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),

@@ -1,0 +1,94 @@
+"""Everything a bench reads, checked before its first cell: a missing weight file, a malformed
+sequence, a face photo among the training photos or a scene without ground truth for every image
+is refused in seconds, not after the hours of training that come before the cells that read it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from ninjadesc.config import Config
+from ninjadesc.data.images import IMAGE_EXTENSIONS
+from ninjadesc.utils import NinjaError
+
+if TYPE_CHECKING:
+    from ninjadesc.bench.cells import Cells
+
+
+def _holds_images(folder: Path, nested: bool) -> bool:
+    """Image files in ``folder`` (``nested``: at any depth, as the scene's image list reads them)."""
+    files = folder.rglob("*") if nested else folder.iterdir()
+    return any(p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".") for p in files)
+
+
+def sfm_scenes(folder: str | Path) -> list[Path]:
+    """The scenes of ``--sfm DIR``: DIR itself when it is one (images directly in it, or an ``images/``
+    folder), else its sub-folders that hold images, in ``images/`` or in the sub-folder, at any depth
+    (a scene's image list takes nested folders too)."""
+    from ninjadesc.sfm.features import scene_root
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise NinjaError(f"--sfm {folder} is not a folder")
+    images = folder / "images"
+    if (images.is_dir() and _holds_images(images, True)) or _holds_images(folder, False):
+        return [folder]
+    scenes = sorted(d for d in folder.iterdir() if d.is_dir() and _holds_images(scene_root(d), True))
+    if not scenes:
+        raise NinjaError(f"--sfm {folder} holds no scene (a folder of images, or of images/ and gt_cameras/)")
+    return scenes
+
+
+def check_scene(cfg: Config, scene: Path) -> None:
+    """What ``sfm`` and ``localize`` need of a scene: pycolmap, two images or more and, where it has
+    ``gt_cameras/``, ground truth for every image and a query split that leaves a map."""
+    from ninjadesc.sfm.database import require_pycolmap
+    from ninjadesc.sfm.features import scene_images
+    from ninjadesc.sfm.gt import read_gt
+    from ninjadesc.sfm.localize import split_queries
+
+    require_pycolmap()
+    try:
+        _, names = scene_images(scene)
+        gt_dir = scene / "gt_cameras"
+        if gt_dir.is_dir():
+            gt = read_gt(gt_dir, names)
+            missing = [n for n in names if n not in gt]
+            if missing:
+                raise NinjaError(f"localisation needs ground truth for every image; {gt_dir} has none for "
+                                 f"{len(missing)}: {', '.join(missing[:5])}")
+            split_queries(names, cfg.sfm.query_every)
+    except NinjaError as e:
+        raise NinjaError(f"--sfm scene {scene}: {e}") from e
+
+
+def check_inputs(b: Cells) -> None:
+    """Refuse any input the bench's cells would refuse later (bases and weights, sequences, face
+    photos, SfM scenes; the attack names are checked when the bench is made)."""
+    from ninjadesc.data.sequences import read_sequence_roots
+    from ninjadesc.features.descriptors import build_base
+
+    extra = [n for n in b.weights if n not in b.bases]
+    if extra:
+        raise NinjaError(f"--weights names {extra[0]!r}, which is not one of --bases {','.join(b.bases)}: add it to "
+                         f"--bases or drop its --weights")
+    for base in b.bases:
+        try:
+            build_base(base, b.weights.get(base))  # an unknown name, a missing or unfit weight file
+        except NinjaError as e:
+            # the bench names each base's file: --weights NAME=FILE
+            raise NinjaError(f"--bases {base}: {str(e).replace('--weights FILE', f'--weights {base}=FILE')}") from e
+    if not b.sequences:
+        raise NinjaError("no sequence folders given (--sequences DIR, repeatable)")
+    read_sequence_roots(b.sequences)
+    if b.face_images is not None:
+        from ninjadesc.evaluation.attack import check_disjoint
+        from ninjadesc.evaluation.faces import FaceDetector
+
+        try:
+            check_disjoint(b.images["train"], b.images["val"], b.face_images)
+        except NinjaError as e:  # the face photos stand in for the test photos there
+            raise NinjaError(f"--faces: {e}") from e
+        FaceDetector()  # OpenCV and its face cascade
+    for scene in b.sfm_scenes:
+        check_scene(b.cfg, scene)
