@@ -17,6 +17,7 @@ from ninjadesc.models.inversion import build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training import train as train_mod
 from ninjadesc.training.stages import MultiForward, phi_step, stage_joint, stage_utility, theta_step
+from ninjadesc.utils import NinjaError
 
 
 @pytest.fixture(scope="module")
@@ -623,6 +624,47 @@ def test_projected_theta_step_leaves_utility_alone_at_first_order(data):
     assert seen == {True, False}
 
 
+def test_projected_theta_step_applies_the_hand_projection(data):
+    """Through ``theta_step`` itself (SGD, lr 1: the update is minus the applied gradient): with
+    λ = ±L the unprojected updates give g_util and g_adv; the projected ones must be
+    g_util + g_adv with g_adv's component along g_util removed exactly where the two conflict —
+    which happens for one of the two signs."""
+    cfg = data.cfg
+    torch.manual_seed(0)
+    ninja = NinjaNet.from_conf(cfg.ninja)
+    phi = build_inversion("unet", 128, cfg.inversion.widths)
+    batch = data.train[torch.arange(4)]
+    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    recon = ReconstructionLoss(None)
+
+    def update(lam, project):
+        n = copy.deepcopy(ninja)
+        opt = torch.optim.SGD(n.parameters(), lr=1.0)
+        torch.manual_seed(1)  # the same dropout masks in every call
+        out = theta_step(n, MultiForward(n), phi, opt, lam, a, p, batch, recon, cfg.images.size, project=project)
+        before = torch.cat([q.detach().reshape(-1) for q in ninja.parameters()])
+        return before - torch.cat([q.detach().reshape(-1) for q in n.parameters()]), out
+
+    lam = 1e5  # L_recon's gradient through this tiny Φ is ~1e-6 of L_util's: scaled to be comparable
+    up, _ = update(lam, False)
+    um, _ = update(-lam, False)
+    g_util, g_adv = (up + um) / 2, (up - um) / 2
+    dot = float(g_util @ g_adv)
+    assert abs(dot) > 0
+    conflicted = 0
+    for sign in (1.0, -1.0):
+        got, diag = update(sign * lam, True)
+        ga = sign * g_adv
+        conflict = float(g_util @ ga) < 0
+        want = g_util + (ga - (g_util @ ga) / (g_util @ g_util) * g_util if conflict else ga)
+        assert diag["projected"] == float(conflict)
+        assert torch.allclose(got, want, atol=1e-5, rtol=1e-4), (sign, float((got - want).abs().max()))
+        if conflict:  # the adversaries' share no longer raises L_util at first order
+            assert abs(float(g_util @ (got - g_util))) < 1e-4 * float(g_util.norm() * ga.norm()) + 1e-7
+        conflicted += conflict
+    assert conflicted == 1
+
+
 def test_joint_stage_with_utility_projection_logs_and_records_it(data, tmp_path):
     """``joint_stage.utility_projection``: the projected Θ-steps' diagnostics go into every epoch's
     log, the setting into the checkpoint's resume metadata (so a plain run cannot resume it), and
@@ -643,16 +685,31 @@ def test_joint_stage_with_utility_projection_logs_and_records_it(data, tmp_path)
                         DistInfo(), recon=data.recon)
         return r, _params(ninja)
 
-    r, _ = run(cfg, 1.0, "projected")
+    r, w_proj = run(cfg, 1.0, "projected")
     row = r["history"][0]
     assert -1 <= row["train_cos_adv_util"] <= 1 and row["train_adv_to_util"] > 0
-    assert 0 <= row["train_projected"] <= 1
+    assert row["train_projected"] in (0.0, 0.5, 1.0)  # the share of the epoch's two Θ-steps that conflicted
+    # a floor no L_util reaches turns the projection off: the plain stage, to float rounding (two
+    # gradients summed instead of one backward; Adam's first steps magnify it)
+    plain = data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 2})
+    _, w_plain = run(plain, 1.0, "plain")
+    r_off, w_off = run(cfg.with_overrides({"joint_stage.projection_floor": 1e9}), 1.0, "floor_unreached")
+    assert r_off["history"][0]["train_projected"] == 0.0
+    assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(w_off, w_plain))
+    # recorded with the checkpoint: a plain stage refuses to resume the projected one
+    from safetensors import safe_open
+
+    with safe_open(str(tmp_path / "projected" / "last.safetensors"), "pt") as h:
+        joint = json.loads(h.metadata()["joint"])
+    assert joint["utility_projection"] is True and joint["projection_floor"] == 0.0
+    with pytest.raises(NinjaError, match="utility_projection"):
+        stage_joint(NinjaNet.from_conf(plain.ninja), build_inversion("unet", 128, plain.inversion.widths), 1.0,
+                    data.pairs, data.val_pairs, data.train, data.val, plain, tmp_path / "projected", DistInfo(),
+                    resume=True, recon=data.recon)
     r0, w0 = run(cfg, 0.0, "lam0_projected")
     _, w0_plain = run(data.cfg.with_overrides({"joint_stage.epochs": 1, "joint_stage.steps_per_epoch": 2}), 0.0,
                       "lam0_plain")
     assert _same(w0, w0_plain) and "train_cos_adv_util" not in r0["history"][0]
-    from ninjadesc.utils import NinjaError
-
     with pytest.raises(NinjaError, match="projection_floor"):
         run(cfg.with_overrides({"joint_stage.projection_floor": -1.0}), 1.0, "bad")
 
