@@ -31,7 +31,7 @@ from ninjadesc.evaluation.mma import evaluate_mma, match_errors, mutual_nn, to_n
 from ninjadesc.evaluation.spec import Descriptor, features_for_image, resolve
 from ninjadesc.evaluation.stats import mean_ci, paired_privacy
 from ninjadesc.report.attacks import comparison_grid
-from ninjadesc.report.figures import match_figure
+from ninjadesc.plots import embed_png, match_figure
 from ninjadesc.training.train import main as train_main
 from ninjadesc.utils import NinjaError, environment, read_json, resolve_device, seed_everything, write_json
 
@@ -167,8 +167,6 @@ def summary_table(m: dict[str, Any]) -> str:
 
 
 def _report(out: Path, m: dict[str, Any]) -> None:
-    from ninjadesc.report.bench_report import _img
-
     n = m["attack_raw"]["n_images"]
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>NinjaDesc demo</title><style>"
             f"body{{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}}img{{max-width:100%}}"
@@ -178,6 +176,6 @@ def _report(out: Path, m: dict[str, Any]) -> None:
             f"saw. Raw {html.escape(m['base'])} descriptors leak the image; NinjaDesc should leave little more than "
             f"the keypoint positions do. Matching is measured on {m['utility']['n_pairs']} image pairs made "
             f"from the same photos.</p><pre>{html.escape(summary_table(m))}</pre>"
-            f"<h2>Reconstructions</h2>{_img(out / 'reconstructions.png')}<h2>Matches</h2>{_img(out / 'matches.png')}"
+            f"<h2>Reconstructions</h2>{embed_png(out / 'reconstructions.png')}<h2>Matches</h2>{embed_png(out / 'matches.png')}"
             f"<p>Photographs: {html.escape(m['sources'])}. Wall time {m['wall_s']:.0f} s.</p></body></html>")
     (out / "report.html").write_text(page)

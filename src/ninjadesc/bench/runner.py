@@ -38,7 +38,7 @@ class Bench(Cells):
         results["jobs"] = self.jobs
         if self.d.is_main:
             if face_figure is not None:
-                from ninjadesc.report.figures import image_grid
+                from ninjadesc.plots import image_grid
 
                 image_grid(face_figure[0], self.out / "faces.png", captions=face_figure[1])
             write_report(results, per_base, self)

@@ -43,7 +43,7 @@ from ninjadesc.features.samples import SampleSet
 from ninjadesc.inverter import InversionBudget, predict, to_channels_last, train_inversion
 from ninjadesc.models.inverse import train_inverse_mlp
 from ninjadesc.models.inversion import build_inversion
-from ninjadesc.report.figures import image_grid
+from ninjadesc.plots import image_grid
 from ninjadesc.utils import NinjaError, amp_dtype, environment, make_generator, read_json, write_json
 
 log = logging.getLogger("ninjadesc")
@@ -364,7 +364,7 @@ def learning_curve(history: list[dict], budget: InversionBudget) -> dict[str, An
 
 
 def curve_figure(curve: dict[str, Any], path: Path, label: str) -> None:
-    from ninjadesc.report.figures import line_plot
+    from ninjadesc.plots import line_plot
 
     state = "converged" if curve["converged"] else "not converged"
     line_plot({label: (curve["steps"], curve["val_ssim"])}, path, "step", "validation SSIM",

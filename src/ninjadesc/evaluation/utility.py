@@ -31,7 +31,7 @@ from ninjadesc.evaluation.hpatches import evaluate_patch_tasks, generate_hpatche
 from ninjadesc.evaluation.mma import evaluate_mma
 from ninjadesc.evaluation.patch_metrics import fpr95, pair_distances
 from ninjadesc.evaluation.spec import Descriptor
-from ninjadesc.report.figures import line_plot
+from ninjadesc.plots import line_plot
 from ninjadesc.utils import NinjaError, environment, write_json
 
 log = logging.getLogger("ninjadesc")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ninjadesc.evaluation.attack import load_attack, load_figure
 from ninjadesc.evaluation.image_metrics import batch_metrics
-from ninjadesc.report.figures import image_grid
+from ninjadesc.plots import image_grid
 from ninjadesc.utils import NinjaError, write_json
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import base64
 import datetime as _dt
 import html
 from pathlib import Path
@@ -14,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import yaml  # noqa: E402
 
+from ninjadesc.plots import embed_png  # noqa: E402
 from ninjadesc.report.attacks import comparison_grid  # noqa: E402
 from ninjadesc.utils import write_json  # noqa: E402
 
@@ -226,11 +226,6 @@ def _html_table(rows: list[list[str]]) -> str:
     return f"<table>{h}{b}</table>"
 
 
-def _img(path: Path) -> str:
-    data = base64.b64encode(path.read_bytes()).decode()
-    return f'<img alt="{path.name}" src="data:image/png;base64,{data}">'
-
-
 def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> None:
     out: Path = bench.out
     write_json(out / "results.json", results)
@@ -301,10 +296,10 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
             f"{html.escape(results['command'])}</code></p><h2>Privacy</h2>{_html_table(pt)}<p>Descriptor-free floor SSIM: "
             f"{html.escape(floors)}</p>" + (f"<p>{html.escape(curve)}</p>" if curve else "")
             + (f"<h2>Worst case over the attacks</h2>{_html_table(wt)}" if wt else "")
-            + (f"<h2>Faces</h2>{_html_table(ft)}{_img(out / 'faces.png')}" if ft else "")
+            + (f"<h2>Faces</h2>{_html_table(ft)}{embed_png(out / 'faces.png')}" if ft else "")
             + f"<h2>Utility</h2>{_html_table(ut)}"
             + (f"<h2>SfM and localisation</h2>{_html_table(st)}" if st else "")
-            + f"<h2>Trade-off</h2>{_img(out / 'tradeoff.png')}"
-            f"<h2>Reconstructions</h2>{_img(out / 'reconstructions.png')}<h2>Config</h2><pre>"
+            + f"<h2>Trade-off</h2>{embed_png(out / 'tradeoff.png')}"
+            f"<h2>Reconstructions</h2>{embed_png(out / 'reconstructions.png')}<h2>Config</h2><pre>"
             f"{html.escape(yaml.safe_dump(results['config'], sort_keys=False))}</pre></body></html>")
     (out / "report.html").write_text(page)

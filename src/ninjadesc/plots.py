@@ -1,7 +1,11 @@
-"""Figures as PNG: reconstruction grids, MMA curves, the privacy–utility trade-off."""
+"""Figures as PNG: image grids, line plots, match panels, and a PNG embedded in HTML.
+
+Drawing only: no project imports, so that every layer that writes a figure (evaluation, report,
+the demo) can use it."""
 
 from __future__ import annotations
 
+import base64
 from pathlib import Path
 from typing import Sequence
 
@@ -101,3 +105,9 @@ def match_figure(panels: Sequence[dict], path: str | Path, dpi: int = 100) -> Pa
     fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
+
+
+def embed_png(path: Path) -> str:
+    """An ``<img>`` element carrying the PNG at ``path`` inline (base64), for one-file HTML pages."""
+    data = base64.b64encode(Path(path).read_bytes()).decode()
+    return f'<img alt="{Path(path).name}" src="data:image/png;base64,{data}">'
