@@ -463,3 +463,19 @@ def test_bench_checks_every_input_before_the_first_cell(photo_sets, sequences, t
         r = CliRunner().invoke(cli, [*args, *extra])
         assert r.exit_code == 2 and message in r.output, (extra, r.output)
         assert "Traceback" not in r.output and not out.exists(), extra
+
+
+def test_bench_writes_only_into_a_folder_of_its_own(photo_sets, sequences, tmp_path):
+    """--out must be new, empty or a bench's: the report files would replace a user's own."""
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--lams", "1.0",
+            "--preset", "tiny"]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "report.md").write_text("my report")
+    r = CliRunner().invoke(cli, [*args, "--out", str(mine)])
+    assert r.exit_code == 2 and "holds files that are not a bench's (report.md)" in r.output, r.output
+    assert (mine / "report.md").read_text() == "my report" and sorted(p.name for p in mine.iterdir()) == ["report.md"]
+    (tmp_path / "file").write_text("x")
+    r = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "file")])
+    assert r.exit_code == 2 and "is a file" in r.output, r.output

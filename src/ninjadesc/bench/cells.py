@@ -2,7 +2,8 @@
 
 A cell is finished when its ``metrics.json`` (``stages12.json`` for stages 1–2) exists under this
 protocol version and its ``config.yaml`` agrees with the bench's on every setting the cell depends
-on; otherwise it is moved to ``<cell>.stale`` (the previous ``.stale`` replaced) and recomputed.
+on; otherwise it is moved to ``<cell>.stale`` and recomputed (an older ``.stale`` is replaced when it is
+a cell the bench wrote, and anything else of that name is refused, never deleted).
 """
 
 from __future__ import annotations

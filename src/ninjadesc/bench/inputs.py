@@ -62,9 +62,29 @@ def check_scene(cfg: Config, scene: Path) -> None:
         raise NinjaError(f"--sfm scene {scene}: {e}") from e
 
 
+def check_out(b: Cells) -> None:
+    """``--out`` is new, empty or a bench's own folder: the bench writes ``results.json``,
+    ``report.md``, ``report.html`` and figures there, replacing earlier ones, so a folder of other
+    files is refused rather than written into."""
+    out = b.out
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise NinjaError(f"--out {out} is a file: give a folder for the bench")
+    entries = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    # what a bench writes first: its summary, the mean-image cell, a base's cells
+    if not entries or {"results.json", "mean-image", *b.bases} & set(entries):
+        return
+    raise NinjaError(f"--out {out} holds files that are not a bench's ({', '.join(entries[:3])}"
+                     f"{', …' if len(entries) > 3 else ''}), and the bench writes its report there: give a new or "
+                     f"empty folder")
+
+
 def check_inputs(b: Cells) -> None:
     """Refuse any input the bench's cells would refuse later (bases and weights, sequences, face
-    photos, SfM scenes; the attack names are checked when the bench is made)."""
+    photos, SfM scenes; the attack names are checked when the bench is made), and an ``--out`` that
+    is not the bench's."""
+    check_out(b)
     from ninjadesc.data.sequences import read_sequence_roots
     from ninjadesc.features.descriptors import build_base
 
