@@ -14,27 +14,39 @@ import sys
 from pathlib import Path
 
 import click
+from click.core import ParameterSource
 
 from ninjadesc import __version__
 from ninjadesc.config import PRESETS, Config, load_config
+from ninjadesc.models.inference import DEFAULT_PRECISION, PRECISION_CHOICES
+from ninjadesc.speed import ROW_SECONDS as SPEED_ROW_SECONDS
+from ninjadesc.speed import SECTIONS as SPEED_SECTIONS
 from ninjadesc.utils import NinjaError, environment, resolve_device, seed_everything, setup_logging
 
 log = logging.getLogger("ninjadesc")
 
 
+def example(*lines: str) -> str:
+    """A command's ``Example:`` block (its help epilog), kept as written."""
+    return "\b\nExample:\n" + "\n".join(f"  {line}" for line in lines)
+
+
 # --------------------------------------------------------------------------- shared options
-def config_options(default_preset: str = "cpu"):
+def config_options(default_preset: str = "cpu", set_example: str = "runtime.seed=1"):
     def deco(f):
         f = click.option("--preset", type=click.Choice(PRESETS), default=None,
                          help=f"named configuration (default {default_preset})")(f)
         f = click.option("--config", "config_file", type=click.Path(dir_okay=False), default=None,
                          help="a config.yaml to start from instead of a preset")(f)
         f = click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-                         help="override one config value, e.g. --set attack.steps=500 (repeatable)")(f)
+                         help=f"override one config value, e.g. --set {set_example} (repeatable; "
+                              f"`ninjadesc config` prints them all)")(f)
         f = click.option("--seed", type=int, default=None, help="random seed (runtime.seed)")(f)
         f = click.option("--device", default=None, help="auto | cpu | cuda | cuda:N")(f)
-        f = click.option("--cache", type=click.Path(file_okay=False), default=None,
-                         help="cache folder for base descriptors (default ~/.cache/ninjadesc or $NINJADESC_CACHE)")(f)
+        if "cache" in inspect.signature(f).parameters:  # only commands that extract descriptors
+            f = click.option("--cache", type=click.Path(file_okay=False), default=None,
+                             help="cache folder for base descriptors (default ~/.cache/ninjadesc or "
+                                  "$NINJADESC_CACHE)")(f)
 
         @functools.wraps(f)
         def wrapper(*args, preset, config_file, overrides, seed, device, **kw):
@@ -50,8 +62,6 @@ def config_options(default_preset: str = "cpu"):
                 import torch
 
                 torch.set_num_threads(cfg.runtime.threads)
-            if "cache" not in inspect.signature(f).parameters:
-                kw.pop("cache", None)
             return f(*args, cfg=cfg, **kw)
 
         return wrapper
@@ -116,20 +126,21 @@ def cli(verbose: bool) -> None:
 
 
 # --------------------------------------------------------------------------- config
-@cli.command("config")
-@config_options()
+@cli.command("config", epilog=example('ninjadesc config --preset cpu --set joint_stage.lam=30 > my.yaml'), short_help='Print the resolved configuration as YAML.')
+@config_options(set_example="joint_stage.lam=30")
 def config_cmd(cfg: Config) -> None:
     """Print the resolved configuration (YAML)."""
     click.echo(cfg.to_yaml(), nl=False)
 
 
 # --------------------------------------------------------------------------- extract / convert
-PRECISION_OPTION = click.option("--precision", type=click.Choice(["fp32", "bf16"]), default="fp32", show_default=True,
-                                help="NinjaNet arithmetic (BatchNorms folded; bf16: matrix products in bfloat16; "
-                                     "extract: with --run)")
+PRECISION_OPTION = click.option("--precision", type=click.Choice(PRECISION_CHOICES), default=DEFAULT_PRECISION,
+                                show_default=True,
+                                help="NinjaNet arithmetic, BatchNorms folded: fp32, bf16 (matrix products in bfloat16) "
+                                     "or auto (bf16 where the CPU/GPU has native bf16, else fp32)")
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc extract --images photos/ --base sift --out sift.h5', 'ninjadesc extract --images photos/ --run runs/sift_l10 --out ninjadesc.h5'), short_help='Detect and describe a folder of images into one .h5.')
 @click.option("--images", required=True, type=click.Path(), help="folder of images")
 @click.option("--base", default=None, help="base descriptor: sift, hardnet, sosnet, tfeat, hynet, hardtfeat")
 @click.option("--run", "run_dir", default=None, type=click.Path(file_okay=False),
@@ -138,9 +149,9 @@ PRECISION_OPTION = click.option("--precision", type=click.Choice(["fp32", "bf16"
 @click.option("--detector", type=click.Choice(["harris", "dog"]), default=None,
               help="keypoint detector (default: the preset's match detector)")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write (.h5)")
-@click.option("--skip-bad-images", is_flag=True)
+@click.option("--skip-bad-images", is_flag=True, help="skip unreadable images (listed) instead of stopping")
 @PRECISION_OPTION
-@config_options()
+@config_options(set_example="keypoints.match_max_keypoints=4000")
 def extract(images, base, run_dir, weights, detector, out, skip_bad_images, precision, cfg: Config) -> None:
     """Detect and describe every image of a folder into one HDF5 feature file (hloc layout)."""
     from ninjadesc.features.descriptors import build_base
@@ -148,14 +159,17 @@ def extract(images, base, run_dir, weights, detector, out, skip_bad_images, prec
 
     if (base is None) == (run_dir is None):
         raise click.UsageError("give --base NAME (base descriptors) or --run RUN (its NinjaDesc), not both")
+    if run_dir is None and click.get_current_context().get_parameter_source("precision") != ParameterSource.DEFAULT:
+        raise click.UsageError("--precision sets NinjaNet's arithmetic: it needs --run RUN (base descriptors "
+                               "are written as the base computes them)")
     encoder, attrs = None, None
     if run_dir is not None:
         from ninjadesc.evaluation.spec import load_run
-        from ninjadesc.models.inference import FoldedNinjaNet
+        from ninjadesc.models.inference import build_encoder
 
         _, b, net = load_run(run_dir, "cpu", weights)
-        encoder = FoldedNinjaNet.from_ninjanet(net, precision)
-        attrs = {"ninjanet": str(Path(run_dir).resolve()), "precision": precision}
+        encoder = build_encoder(net, precision)
+        attrs = {"ninjanet": str(Path(run_dir).resolve()), "precision": encoder.precision}
     else:
         b = build_base(base, weights, "cpu")
     s = main(cfg, images, b, out, detector, encoder, skip_bad=skip_bad_images, extra_attrs=attrs)
@@ -163,7 +177,7 @@ def extract(images, base, run_dir, weights, detector, out, skip_bad_images, prec
                f"{s['images_per_s']:.2f} images/s" + (f", skipped {len(s['skipped'])}" if s["skipped"] else ""))
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc convert --run runs/sift_l10 --features sift.h5 --out ninjadesc.h5'), short_help='Convert a base-descriptor .h5 into NinjaDesc.')
 @click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
 @click.option("--features", required=True, type=click.Path(dir_okay=False), help="feature file of the run's base")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write")
@@ -175,7 +189,7 @@ def convert(run_dir, features, out, weights, precision) -> None:
     from ninjadesc.evaluation.spec import load_run
     from ninjadesc.features.convert import convert_file
     from ninjadesc.features.featurefile import open_features
-    from ninjadesc.models.inference import FoldedNinjaNet
+    from ninjadesc.models.inference import build_encoder
 
     _, base, net = load_run(run_dir, "cpu", weights)
     ff = open_features(features)
@@ -184,31 +198,33 @@ def convert(run_dir, features, out, weights, precision) -> None:
     if ff.attrs.get("base") != base.name or ff.attrs.get("weights_id") not in (None, base.weights_id):
         raise NinjaError(f"{features} holds {ff.attrs.get('base')}@{ff.attrs.get('weights_id')} descriptors, but "
                          f"the run was trained on {base.key}; extract with the run's base first")
-    enc = FoldedNinjaNet.from_ninjanet(net, precision)
+    enc = build_encoder(net, precision)
     s = convert_file(ff.path, out, enc, net.dim,
-                     {**ff.attrs, "ninjanet": str(Path(run_dir).resolve()), "precision": precision})
+                     {**ff.attrs, "ninjanet": str(Path(run_dir).resolve()), "precision": enc.precision})
     click.echo(f"converted {s['images']} images ({s['descriptors']} descriptors) to NinjaDesc: {out} — "
                f"{s['descriptors_per_s']:.3g} descriptors/s, peak memory {s['peak_rss_mib']:.0f} MiB")
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc export --run runs/sift_l10 --out ninjanet.onnx'), short_help="Export a run's NinjaNet to ONNX (BatchNorms folded).")
 @click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
-@click.option("--format", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True)
+@click.option("--format", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True,
+              help="model format (ONNX: NinjaNet with its BatchNorms folded, fp32)")
 @click.option("--opset", type=int, default=None, help="ONNX opset (default: the project's)")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="model file to write (.onnx)")
 def export(run_dir, fmt, opset, out) -> None:
     """Export a run's NinjaNet (BatchNorms folded, fp32) for runtimes without PyTorch."""
-    from ninjadesc.evaluation.spec import load_run
+    from ninjadesc.evaluation.spec import read_run
     from ninjadesc.models.inference import ONNX_OPSET, export_onnx
 
-    cfg, base, net = load_run(run_dir, "cpu")
-    s = export_onnx(net, out, {"base": base.key, "run": Path(run_dir).name, "ninjadesc_version": __version__,
-                               "lam": str(cfg.joint_stage.lam)}, opset or ONNX_OPSET)
+    cfg, net, meta = read_run(run_dir)  # NinjaNet alone: the base descriptor (and its weights) is not needed
+    base_key = meta.get("base") or cfg.base
+    s = export_onnx(net.eval(), out, {"base": base_key, "run": Path(run_dir).name, "ninjadesc_version": __version__,
+                                      "lam": str(cfg.joint_stage.lam)}, opset or ONNX_OPSET)
     click.echo(f"wrote {out}: ONNX opset {s['opset']}, input 'descriptors' (N, {s['dim']}) float32 unit "
-               f"{base.key} descriptors, output 'ninjadesc' (N, {s['dim']})")
+               f"{base_key} descriptors, output 'ninjadesc' (N, {s['dim']})")
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc soften --run runs/sift_l10 --strength 0.5 --out runs/sift_l10_half'), short_help='A residual NinjaNet with a scaled gate, no retraining.')
 @click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
 @click.option("--strength", required=True, type=float,
               help="the residual gate's factor: 1 = the run itself, 0 = its base descriptor")
@@ -223,13 +239,13 @@ def soften(run_dir, strength, out) -> None:
                f"{r['softened_from']}); audit it with `ninjadesc attack --descriptor {out}` before use")
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc precision --run runs/sift_l10 --sequences data/sequences --out precision.json'), short_help='Matching cost of bf16 vs fp32 NinjaNet inference.')
 @click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences (repeatable)")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="the base's weight file, if moved")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="JSON file for the figures")
-@config_options()
+@config_options(set_example="keypoints.match_max_keypoints=4000")
 def precision(run_dir, sequences, weights, out, cfg: Config) -> None:
     """Matching cost of each inference precision: changed mutual-NN matches and MMA vs eager fp32."""
     from ninjadesc.evaluation.precision import format_report, main
@@ -238,7 +254,7 @@ def precision(run_dir, sequences, weights, out, cfg: Config) -> None:
 
 
 # --------------------------------------------------------------------------- train / demo
-@cli.command()
+@cli.command(epilog=example('ninjadesc train --train-images photos/train --val-images photos/val --base sift --lam 10 --out runs/sift_l10'), short_help='Train NinjaNet for a base descriptor (three stages).')
 @image_split_options("train", "val")
 @click.option("--base", default=None, help="base descriptor (default: the config's)")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the base")
@@ -249,7 +265,7 @@ def precision(run_dir, sequences, weights, out, cfg: Config) -> None:
 @click.option("--resume", is_flag=True, help="continue from the run folder's last checkpoints")
 @click.option("--stages-from", type=click.Path(file_okay=False), default=None,
               help="run stage 3 only, starting from the stages 1–2 of this run (or bench stages12) folder")
-@config_options()
+@config_options(set_example="joint_stage.epochs=8")
 def train(images_all, split, skip_bad_images, train_images, val_images, base, weights, lam, pairs, out, resume,
           stages_from, cache, cfg: Config) -> None:
     """Train NinjaNet for a base descriptor: the three stages into a run folder."""
@@ -277,10 +293,13 @@ def train(images_all, split, skip_bad_images, train_images, val_images, base, we
         click.echo(f"run {out}: {s12}{s3} ({m['wall_s']:.0f} s)")
 
 
-@cli.command()
-@click.option("--out", default="ninjadesc-demo", show_default=True, type=click.Path(file_okay=False))
-@click.option("--preset", type=click.Choice(PRESETS), default="demo", show_default=True)
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE")
+@cli.command(epilog=example('ninjadesc demo --out ninjadesc-demo'), short_help='The whole method on built-in photos, no download.')
+@click.option("--out", default="ninjadesc-demo", show_default=True, type=click.Path(file_okay=False),
+              help="folder for the demo (new or empty, or an earlier demo's)")
+@click.option("--preset", type=click.Choice(PRESETS), default="demo", show_default=True,
+              help="named configuration (demo: the 128-px, minutes-long one)")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="override one config value, e.g. --set joint_stage.lam=100 (repeatable)")
 @click.option("--crops-per-photo", type=click.IntRange(1), default=None,
               help="random training views per training photo (default: the demo's own)")
 def demo(out, preset, overrides, crops_per_photo) -> None:
@@ -296,7 +315,7 @@ def demo(out, preset, overrides, crops_per_photo) -> None:
 
 
 # --------------------------------------------------------------------------- evaluation
-@cli.command()
+@cli.command(epilog=example('ninjadesc utility --sequences data/sequences --descriptor runs/sift_l10 --compare raw:sift --out utility/'), short_help='Matching utility: MMA, HPatches tasks, FPR95.')
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences (a folder of sequence folders, or one sequence; repeatable)")
 @click.option("--descriptor", "spec", required=True, help="raw:NAME | RUN folder | file:PATH.h5")
@@ -305,43 +324,55 @@ def demo(out, preset, overrides, crops_per_photo) -> None:
               "via raw:NAME@FILE)")
 @click.option("--hpatches", type=click.Path(file_okay=False), default=None, help="a real hpatches-release folder")
 @click.option("--phototour", default=None, help="ROOT:NAME for FPR95 on PhotoTour test pairs")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
-@config_options()
-def utility(sequences, spec, weights, compare, hpatches, phototour, out, cache, cfg: Config) -> None:
-    """Matching utility: MMA, HPatches patch tasks and FPR95 (DESIGN §3)."""
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="folder for metrics.json, utility.md and mma.png")
+@PRECISION_OPTION
+@config_options(set_example="keypoints.match_max_keypoints=4000")
+def utility(sequences, spec, weights, compare, hpatches, phototour, out, precision, cache, cfg: Config) -> None:
+    """Matching utility: MMA on homography sequences (D2-Net protocol), HPatches patch tasks and FPR95,
+    as docs/protocols.md defines them."""
     from ninjadesc.evaluation.utility import main
 
-    ds = [_resolve_spec(spec, weights)] + [_resolve_spec(c, None) for c in compare]
+    ds = [_resolve_spec(spec, weights, precision)] + [_resolve_spec(c, None, precision) for c in compare]
     r = main(cfg, list(sequences), ds, out, hpatches, phototour)
     click.echo(r["table"], nl=False)
 
 
-def _resolve_spec(spec: str, weights):
+def _resolve_spec(spec: str, weights, precision: str | None = None):
     """``raw:NAME@FILE`` is shorthand for a spec with its own weight file (used by --compare)."""
     from ninjadesc.evaluation.spec import resolve
 
     if "@" in spec and weights is None and not Path(spec).exists():
         spec, weights = spec.split("@", 1)
-    return resolve(spec, weights, "cpu")
+    return resolve(spec, weights, "cpu", precision)
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc attack --train-images photos/train --val-images photos/val --test-images photos/test --descriptor runs/sift_l10 --mode inverse-mlp --out attacks/l10_inverse'), short_help='Train a fresh inversion attacker and score it.')
 @image_split_options("train", "val", "test")
 @click.option("--descriptor", "spec", required=True, help="raw:NAME | RUN | file:PATH.h5 | kponly:NAME | mean-image")
-@click.option("--weights", type=click.Path(dir_okay=False), default=None)
-@click.option("--arch", type=click.Choice(["unet", "uresnet"]), default=None, help="attacker architecture")
+@click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the descriptor's base")
+@click.option("--arch", type=click.Choice(["unet", "uresnet"]), default=None,
+              help="attacker architecture: unet (the paper's, default: attack.arch) or uresnet (ResNet-50 encoder, "
+                   "additive skips; the paper's supplementary)")
 @click.option("--mode", type=click.Choice(["direct", "nn", "oracle", "inverse-mlp", "adaptive"]), default="direct",
-              show_default=True)
-@click.option("--steps", type=int, default=None, help="training steps (default: the preset's attack.steps)")
+              show_default=True,
+              help="direct: a fresh attacker trained on the descriptor's maps; inverse-mlp: an MLP maps NinjaDesc back "
+                   "to the base, then the raw attacker; nn: the nearest database NinjaDesc's base descriptor, then "
+                   "the raw attacker; adaptive: fine-tunes the run's co-trained adversary; oracle: the true base "
+                   "descriptor among the k nearest (a diagnostic bound, never a privacy figure)")
+@click.option("--steps", type=click.IntRange(min=0), default=None,
+              help="training steps (default: the preset's attack.steps; 0 scores the starting network as it is)")
 @click.option("--raw-attack", type=click.Path(file_okay=False), default=None,
               help="nn/oracle/inverse-mlp: reuse the attacker of a finished raw:NAME attack folder")
 @click.option("--floor", "floor_dirs", multiple=True, type=click.Path(file_okay=False),
               help="attack folders of the descriptor-free floor (kponly, mean-image): records floor_ssim")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
-@click.option("--resume", is_flag=True)
-@config_options()
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="folder for metrics.json, reconstructions.png and the attacker's weights")
+@click.option("--resume", is_flag=True, help="continue the attacker's training from --out's last checkpoint")
+@PRECISION_OPTION
+@config_options(set_example="attack.steps=4000")
 def attack(images_all, split, skip_bad_images, train_images, val_images, test_images, spec, weights, arch, mode, steps,
-           raw_attack, floor_dirs, out, resume, cache, cfg: Config) -> None:
+           raw_attack, floor_dirs, out, resume, precision, cache, cfg: Config) -> None:
     """Train a fresh inversion attacker on a descriptor and score it on held-out images."""
     from ninjadesc.evaluation.attack import load_attack, run_attack
     from ninjadesc.evaluation.spec import resolve
@@ -349,7 +380,7 @@ def attack(images_all, split, skip_bad_images, train_images, val_images, test_im
     sets = resolve_images(cfg, ("train", "val", "test"), images_all, split,
                           {"train": train_images, "val": val_images, "test": test_images})
     d = _dist_device(cfg)
-    desc = resolve(spec, weights, "cpu")
+    desc = resolve(spec, weights, "cpu", precision)
     floor = max((load_attack(Path(f))["ssim"] for f in floor_dirs), default=None)
     m = run_attack(cfg, desc, sets["train"], sets["val"], sets["test"], Path(out), d, mode, arch, steps,
                    cfg.runtime.seed, resume, cache, skip_bad_images, Path(raw_attack) if raw_attack else None, floor)
@@ -357,9 +388,9 @@ def attack(images_all, split, skip_bad_images, train_images, val_images, test_im
                f"test images" + (f"; floor SSIM {floor:.3f}" if floor is not None else ""))
 
 
-@cli.command("attack-report")
+@cli.command("attack-report", epilog=example('ninjadesc attack-report attacks/raw attacks/l10 attacks/kponly --out attacks/side_by_side'), short_help='Lay attack folders side by side: table and grid.')
 @click.argument("folders", nargs=-1, required=True, type=click.Path(file_okay=False))
-@click.option("--out", required=True, type=click.Path(file_okay=False))
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="folder for the table and grid")
 def attack_report(folders, out) -> None:
     """Lay several attack folders side by side: a table and one PNG grid."""
     from ninjadesc.report.attacks import attack_report as report
@@ -367,11 +398,12 @@ def attack_report(folders, out) -> None:
     click.echo(report([Path(f) for f in folders], Path(out)), nl=False)
 
 
-@cli.command("hpatches-generate")
-@click.option("--sequences", required=True, type=click.Path(file_okay=False))
-@click.option("--out", required=True, type=click.Path(file_okay=False))
+@cli.command("hpatches-generate", epilog=example('ninjadesc hpatches-generate --sequences data/sequences --out hpatches/'), short_help='Write HPatches patch stacks from sequences.')
+@click.option("--sequences", required=True, type=click.Path(file_okay=False),
+              help="HPatches-layout sequences (image folders with H_1_k homographies)")
+@click.option("--out", required=True, type=click.Path(file_okay=False), help="folder for the patch stacks")
 @click.option("--no-jitter", is_flag=True, help="exact projections (no Easy/Hard/Tough jitter)")
-@config_options()
+@config_options(set_example="eval.hp_patches_per_seq=200")
 def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
     """Write HPatches-layout patch stacks (ref, e1…t5) generated from homography sequences."""
     from ninjadesc.data.sequences import read_sequences
@@ -406,7 +438,7 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
         raise click.UsageError(f"{option} takes comma-separated integers, e.g. {option} 0,1,2; got {text!r}") from None
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc bench --train-images photos/train --val-images photos/val --test-images photos/test --sequences data/sequences --attacks direct,inverse-mlp --out bench/'), short_help='The λ sweep: privacy and utility per row, resumable.')
 @image_split_options("train", "val", "test")
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences for the utility rows (repeatable)")
@@ -433,8 +465,9 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
 @click.option("--jobs", default=1, show_default=True, type=click.IntRange(min=1),
               help="cells computed side by side in this many processes, the CPU cores shared out between them "
                    "(runtime.threads each, when set); on a 2-core CPU 2 finishes sooner than 1")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
-@config_options()
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="bench folder: one folder per cell, results.json, report.md / .html (rerun to resume)")
+@config_options(set_example="attack.steps=4000")
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
           seeds, train_seeds, sfm_dir, attacks, faces_dir, jobs, out, cache, cfg: Config) -> None:
     """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
@@ -462,15 +495,19 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
 
 
 # --------------------------------------------------------------------------- SfM / localisation
-@cli.command()
+@cli.command(epilog=example('ninjadesc sfm --images scenes/fountain --gt scenes/fountain/gt_cameras --descriptor raw:sift --out sfm/raw'), short_help='Structure from Motion with any descriptor (COLMAP).')
 @click.option("--images", required=True, type=click.Path(), help="a scene folder (DIR or DIR/images)")
-@click.option("--descriptor", required=True, help="raw:NAME, a run folder or file:PATH.h5")
+@click.option("--descriptor", required=True,
+              help="raw:NAME, a run folder, file:PATH.h5, colmap-sift (COLMAP's SIFT through our matcher) or "
+                   "colmap (COLMAP's own extraction and matching: the reference)")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the base")
-@click.option("--gt", "gt_dir", type=click.Path(), default=None, help="folder of .camera ground-truth files")
+@click.option("--gt", "gt_dir", type=click.Path(), default=None, help="folder of ground-truth <image>.camera files (Strecha format: K, R, camera centre, "
+                   "width height; see docs/cli.md)")
 @click.option("--pairs", "pairs_file", type=click.Path(dir_okay=False), default=None,
               help="image-pair list (name1 name2 per line; default: every pair)")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
-@config_options()
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="folder for the database, the model and metrics.json")
+@config_options(set_example="sfm.max_keypoints=4000")
 def sfm(images, descriptor, weights, gt_dir, pairs_file, out, cfg: Config) -> None:
     """Structure from Motion with any descriptor (COLMAP's incremental mapper through pycolmap)."""
     from ninjadesc.sfm.reconstruct import format_table, run_sfm
@@ -478,14 +515,16 @@ def sfm(images, descriptor, weights, gt_dir, pairs_file, out, cfg: Config) -> No
     click.echo(format_table(run_sfm(cfg, images, descriptor, out, gt_dir, pairs_file, weights)), nl=False)
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc localize --images scenes/fountain --gt scenes/fountain/gt_cameras --descriptor runs/sift_l10 --out loc/l10'), short_help='Visual localisation against a ground-truth map.')
 @click.option("--images", required=True, type=click.Path(), help="a scene folder (DIR or DIR/images)")
-@click.option("--gt", "gt_dir", required=True, type=click.Path(), help="folder of .camera ground-truth files")
-@click.option("--descriptor", required=True, help="raw:NAME, a run folder or file:PATH.h5")
+@click.option("--gt", "gt_dir", required=True, type=click.Path(), help="folder of ground-truth <image>.camera files (Strecha format: K, R, camera centre, "
+                   "width height; see docs/cli.md)")
+@click.option("--descriptor", required=True, help="raw:NAME, a run folder, file:PATH.h5 or colmap-sift")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the base")
 @click.option("--query-every", type=int, default=None, help="every K-th image is a query (default: sfm.query_every)")
-@click.option("--out", required=True, type=click.Path(file_okay=False))
-@config_options()
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="folder for the map, the query poses and metrics.json")
+@config_options(set_example="sfm.ratio=0.8")
 def localize(images, gt_dir, descriptor, weights, query_every, out, cfg: Config) -> None:
     """Visual localisation: a map triangulated from ground-truth poses, queries by 2D–3D matching."""
     from ninjadesc.sfm.localize import format_table, run_localize
@@ -493,15 +532,16 @@ def localize(images, gt_dir, descriptor, weights, query_every, out, cfg: Config)
     click.echo(format_table(run_localize(cfg, images, gt_dir, descriptor, out, query_every, weights)), nl=False)
 
 
-@cli.command("export-colmap")
+@cli.command("export-colmap", epilog=example('ninjadesc export-colmap --features ninjadesc.h5 --database scene.db'), short_help='Write a feature file into a new COLMAP database.')
 @click.option("--features", required=True, type=click.Path(dir_okay=False), help="feature file (hloc layout)")
 @click.option("--matches", type=click.Path(dir_okay=False), default=None, help="hloc match file")
 @click.option("--database", required=True, type=click.Path(dir_okay=False), help="COLMAP database to write")
-def export_colmap(features, matches, database) -> None:
+@click.option("--overwrite", is_flag=True, help="replace the database if it exists (refused otherwise)")
+def export_colmap(features, matches, database, overwrite) -> None:
     """Write a feature file (and matches) into a new COLMAP database for your own COLMAP pipeline."""
     from ninjadesc.sfm.database import export_colmap as run
 
-    s = run(features, database, matches)
+    s = run(features, database, matches, overwrite)
     click.echo(f"wrote {database}: {s['images']} images, {s['keypoints']} keypoints, {s['matched_pairs']} matched pairs")
 
 
@@ -511,41 +551,69 @@ def _image_set(folder: str):
     return image_set(folder)
 
 
-@cli.command()
+def _int_list(option: str, text: str, example: str) -> list[int]:
+    """``1000,10000`` → ``[1000, 10000]``: positive integers, else a usage error naming the option."""
+    try:
+        vals = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        vals = []
+    if not vals or min(vals) < 1:
+        raise click.UsageError(f"{option} takes comma-separated positive integers, e.g. {option} {example}; got {text!r}")
+    return vals
+
+
+@cli.command(epilog=example('ninjadesc speed --what encode --batches 10000,100000 --repeats 1'), short_help='Throughput of encoding, matching, extraction, training.')
 @click.option("--images", type=click.Path(file_okay=False), default=None,
               help="photos for the extraction figures (the first --n-images of them)")
-@click.option("--n-images", type=int, default=8, show_default=True)
+@click.option("--n-images", type=click.IntRange(min=1), default=8, show_default=True,
+              help="photos of --images timed in the extract section")
 @click.option("--bases", default="sift", show_default=True, help="comma-separated bases for extraction")
-@click.option("--weights", "weights", multiple=True, metavar="NAME=FILE")
-@click.option("--batches", default="1000,10000,100000,1000000", show_default=True)
-@click.option("--repeats", type=int, default=5, show_default=True)
-@click.option("--what", default="encode,match,extract,train,convert", show_default=True,
-              help="comma-separated sections (extract needs --images)")
+@click.option("--weights", "weights", multiple=True, metavar="NAME=FILE", help="weight file of a base (repeatable)")
+@click.option("--batches", default="1000,10000,100000,1000000", show_default=True,
+              help="comma-separated descriptor counts for the encode section")
+@click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True,
+              help="timed repeats per row (the median is reported)")
+@click.option("--row-seconds", type=click.FloatRange(min=0, min_open=True), default=SPEED_ROW_SECONDS,
+              show_default=True, help="the most one row of the encode and match tables may take; slower rows are "
+                                      "timed on fewer repeats or rows, and marked")
+@click.option("--what", default=None,
+              help=f"comma-separated sections of {','.join(SPEED_SECTIONS)} [default: all; extract only with "
+                   "--images]")
 @click.option("--match-sizes", default="1000,2000,4000,8000", show_default=True,
               help="descriptors per image for the matching section")
 @click.option("--convert-size", default="1000x1024", show_default=True,
               help="IMAGESxDESCRIPTORS of the generated file for the convert section")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="JSON file for the figures")
-@config_options()
-def speed(images, n_images, bases, weights, batches, repeats, what, match_sizes, convert_size, out, cfg: Config) -> None:
+@config_options(set_example="runtime.threads=2")
+def speed(images, n_images, bases, weights, batches, repeats, row_seconds, what, match_sizes, convert_size, out,
+          cfg: Config) -> None:
     """Throughput: NinjaNet encoding paths vs matmul rooflines, matching, extraction, training, convert."""
     from ninjadesc.data.images import list_images
     from ninjadesc.speed import format_report, main
 
-    w = dict(item.split("=", 1) for item in weights)
+    w = _name_files("--weights", weights)
+    if what is None:
+        sections = tuple(x for x in SPEED_SECTIONS if x != "extract" or images)
+    else:
+        sections = tuple(x.strip() for x in what.split(",") if x.strip())
+        if not sections or set(sections) - set(SPEED_SECTIONS):
+            raise click.UsageError(f"--what takes comma-separated sections of {','.join(SPEED_SECTIONS)}; got {what!r}")
+        if "extract" in sections and not images:
+            raise click.UsageError("--what extract times photos: give --images DIR, or leave extract out of --what")
     paths = list_images(images)[:n_images] if images else []
     try:
         conv = tuple(int(v) for v in convert_size.lower().split("x"))
-        assert len(conv) == 2
+        assert len(conv) == 2 and min(conv) > 0
     except (ValueError, AssertionError):
-        raise click.UsageError(f"--convert-size takes IMAGESxDESCRIPTORS, e.g. 1000x1024; got {convert_size!r}")
+        raise click.UsageError(f"--convert-size takes IMAGESxDESCRIPTORS, e.g. 1000x1024; got {convert_size!r}") from None
     res = main(cfg, Path(out) if out else None, paths, {b: w.get(b) for b in bases.split(",") if b},
-               [int(x) for x in batches.split(",")], repeats, tuple(x for x in what.split(",") if x),
-               tuple(int(x) for x in match_sizes.split(",")), conv)  # type: ignore[arg-type]
+               _int_list("--batches", batches, "1000,100000"), repeats, sections,
+               tuple(_int_list("--match-sizes", match_sizes, "1000,8000")), conv,  # type: ignore[arg-type]
+               row_seconds)
     click.echo(format_report(res), nl=False)
 
 
-@cli.command()
+@cli.command(epilog=example('ninjadesc info'), short_help='Versions, machine, and the registered bases and presets.')
 def info() -> None:
     """Library versions, machine and the registries (bases, presets, architectures)."""
     from ninjadesc.features.descriptors import REGISTRY
