@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from ninjadesc.cli import cli
 from ninjadesc.features.featurefile import ImageFeatures, read_features, write_features
-from ninjadesc.models.inference import FoldedNinjaNet, fold
+from ninjadesc.models.inference import FoldedNinjaNet, build_encoder, fold, resolve_precision
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.utils import NinjaError
 
@@ -91,8 +91,29 @@ def test_bf16_path_is_close_and_unit():
         FoldedNinjaNet.from_ninjanet(net)(torch.zeros(3, 64))
 
 
-def test_onnx_export_matches_pytorch_under_onnxruntime(run_folder, tmp_path, photo_sets):
+@pytest.fixture
+def cpu_residual_run(tmp_path):
+    """A run folder of the ``cpu`` preset's NinjaNet: residual, its gate trained away from 0."""
+    from ninjadesc.config import get_preset
+    from ninjadesc.engine import save_weights
+    from ninjadesc.features.descriptors import build_base
+
+    run = tmp_path / "cpu_run"
+    run.mkdir()
+    cfg = get_preset("cpu")
+    assert cfg.ninja.residual
+    cfg.save(run / "config.yaml")
+    c = cfg.ninja
+    save_weights(run / "ninjanet.safetensors", {"ninjanet": trained_like(5, dim=c.dim, hidden=c.hidden,
+                                                                         n_blocks=c.n_blocks, residual=True)},
+                 {"base": build_base(cfg.base).key})
+    return run
+
+
+@pytest.mark.parametrize("which", ["run_folder", "cpu_residual_run"])
+def test_onnx_export_matches_pytorch_under_onnxruntime(which, request, tmp_path, photo_sets):
     ort = pytest.importorskip("onnxruntime")
+    run_folder = request.getfixturevalue(which)
     import onnx
 
     from ninjadesc.config import get_preset
@@ -111,6 +132,9 @@ def test_onnx_export_matches_pytorch_under_onnxruntime(run_folder, tmp_path, pho
     assert not list(tmp_path.glob(".*tmp*"))
 
     _, base, net = load_run(run_folder)
+    assert net.residual == (which == "cpu_residual_run")
+    if net.residual:  # the skip connection carries x itself: a model that dropped it would be far off
+        assert float(net.gate.detach()) == pytest.approx(0.8)
     img = read_image(sorted(photo_sets["test"].iterdir())[0])
     _, real, _ = describe_whole(img, base, get_preset("tiny"))
     assert real.shape[0] > 20
@@ -216,11 +240,20 @@ def test_precision_report(run_folder, sequences, tmp_path):
     assert r.exit_code == 0, r.output
     res = json.loads((tmp_path / "p.json").read_text())
     assert res["n_pairs"] == 4 and res["reference_matches"] > 0
-    ref = res["paths"]["eager_fp32"]
-    assert ref["lost_share"] == 0 and ref["new_share"] == 0
-    assert res["paths"]["folded_fp32"]["changed_share"] <= 0.01
-    assert abs(res["paths"]["folded_fp32"]["mma"]["3"] - ref["mma"]["3"]) <= 0.01
-    assert 0 <= res["paths"]["folded_bf16"]["changed_share"] <= 1
+    ref, fp32, bf16 = (res["paths"][p] for p in ("eager_fp32", "folded_fp32", "folded_bf16"))
+    assert ref["lost_share"] == 0 and ref["new_share"] == 0 and ref["max_abs_diff"] == 0
+    # each folded path really ran: fp32 equals the reference to float rounding, bf16 carries bf16's
+    # rounding (≈ 2⁻⁹ relative per product) but no more
+    assert fp32["max_abs_diff"] <= 1e-5 and fp32["changed_share"] <= 0.01
+    assert abs(fp32["mma"]["3"] - ref["mma"]["3"]) <= 0.01
+    assert 1e-4 < bf16["max_abs_diff"] < 0.05
+    assert bf16["matches"] > 0.8 * ref["matches"] and bf16["changed_share"] < 0.2
+    assert abs(bf16["mma"]["3"] - ref["mma"]["3"]) <= 0.1
+    for p in res["paths"].values():
+        assert p["lost_share"] * res["reference_matches"] - p["new_share"] * p["matches"] == pytest.approx(
+            res["reference_matches"] - p["matches"], abs=1e-6)  # lost − new = the change in the match count
+    assert res["auto"] == f"folded_{resolve_precision('auto')}"
+    assert f"--precision auto runs {res['auto']} here" in r.output
 
 
 def test_speed_sections_write_the_results_contract(tmp_path):
@@ -230,15 +263,147 @@ def test_speed_sections_write_the_results_contract(tmp_path):
     res = main(get_preset("tiny"), tmp_path / "s.json", [], {}, [500, 3000], 1, ("encode", "match", "convert"),
                (200,), (4, 300))
     saved = json.loads((tmp_path / "s.json").read_text())
+    info = saved["encode_info"]
     paths = {r["path"] for r in saved["encode"]}
-    assert {"eager_fp32", "folded_fp32", "folded_bf16", "mm_fp32", "mm_bf16"} <= paths
-    assert ("onnxruntime" in paths) == saved["encode_info"]["onnxruntime"]
+    assert {"eager_fp32", "folded_fp32", "folded_bf16", "mm_fp32", "mm_bf16", "auto"} <= paths
+    assert ("onnxruntime" in paths) == info["onnxruntime"]
     assert all(r["per_s"] > 0 and r["batch"] in (500, 3000) for r in saved["encode"])
+    # the auto row is the path --precision auto runs here, with that path's figures
+    assert info["auto"] == f"folded_{resolve_precision('auto')}"
+    rows = {(r["batch"], r["path"]): r for r in saved["encode"]}
+    assert all(rows[b, "auto"]["per_s"] == rows[b, info["auto"]]["per_s"] for b in (500, 3000))
+    # bf16 paths are marked emulated exactly where bf16 products measured slower than fp32 ones
+    assert all(r["emulated"] == (info["bf16_emulated"] and "bf16" in r["path"]) for r in saved["encode"])
+    assert info["bf16_emulated"] == (rows[500, "mm_bf16"]["per_s"] < rows[500, "mm_fp32"]["per_s"])
     assert {(r["n"], r["precision"]) for r in saved["match"]} == {(200, "fp32"), (200, "bf16")}
     assert saved["convert"]["fp32"]["descriptors"] == 1200
-    assert "folded_bf16" in format_report(res)
+    assert ("bf16" in saved["convert"]) == (not info["bf16_emulated"])
+    report = format_report(res)
+    assert "folded_bf16" in report and f"auto = {info['auto']}" in report and "auto / ceiling" in report
     with pytest.raises(NinjaError, match="unknown speed section"):
         main(get_preset("tiny"), None, [], {}, [500], 1, ("encode", "warp"))
+    with pytest.raises(NinjaError, match="--images"):
+        main(get_preset("tiny"), None, [], {}, [500], 1, ("extract",))
+
+
+def test_speed_rows_are_bounded_in_time(tmp_path):
+    """A row that would overrun its time budget is timed on fewer repeats and rows, and says so."""
+    from ninjadesc.config import get_preset
+    from ninjadesc.speed import PROBE_ROWS, encode_throughput, format_report, timeit
+
+    calls = []
+    t = timeit(lambda: calls.append(sum(range(200_000))), repeats=50, budget_s=0.01)
+    assert 1 <= t["repeats"] < 50 and len(calls) == t["repeats"] + 1
+    enc = encode_throughput(get_preset("tiny"), [PROBE_ROWS, 200_000], 5, tmp_path, row_s=0.05)
+    big = [r for r in enc["rows"] if r["batch"] == 200_000 and r["path"] in ("eager_fp32", "folded_fp32", "mm_fp32")]
+    assert big and all(r["shortened"] and PROBE_ROWS <= r["rows_timed"] < 200_000 and r["repeats"] < 5 for r in big)
+    assert all(r["shortened"] == (r["rows_timed"] < r["batch"]) for r in enc["rows"])
+    assert "* timed on fewer rows" in format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1},
+                                                     "encode": enc["rows"], "encode_info": enc})
+
+
+@pytest.fixture
+def bf16_hardware(monkeypatch):
+    """Set what the one hardware check (``utils.cpu_supports_bf16``) answers; the per-process
+    choices are forgotten before and after."""
+    from ninjadesc import utils
+    from ninjadesc.models import inference
+
+    def set_native(native: bool) -> None:
+        monkeypatch.setattr(utils, "cpu_supports_bf16", lambda: native)
+        inference._auto_precision.cache_clear()
+        inference._warn_emulated.cache_clear()
+
+    yield set_native
+    inference._auto_precision.cache_clear()
+    inference._warn_emulated.cache_clear()
+
+
+def test_auto_precision_follows_native_bf16_and_is_chosen_once(bf16_hardware, caplog):
+    from ninjadesc.utils import amp_dtype
+
+    net = trained_like(residual=True)
+    x = unit(300)
+    for native, want in ((True, "bf16"), (False, "fp32")):
+        bf16_hardware(native)
+        caplog.clear()
+        with caplog.at_level("INFO", logger="ninjadesc"):
+            assert resolve_precision("auto") == want
+            enc = build_encoder(net)  # auto is the default
+            assert resolve_precision("auto", torch.device("cpu")) == want
+        assert enc.precision == want and enc.weights[0].dtype == {"bf16": torch.bfloat16, "fp32": torch.float32}[want]
+        chosen = [r for r in caplog.records if "--precision auto" in r.getMessage()]
+        assert len(chosen) == 1 and f"folded {want}" in chosen[0].getMessage()  # logged once per process
+        assert not [r for r in caplog.records if r.levelname == "WARNING"]
+        # the same check decides training's runtime.amp: auto
+        assert amp_dtype("auto", torch.device("cpu")) == (torch.bfloat16 if native else None)
+        with torch.no_grad():
+            assert (enc(x) - net(x)).abs().max() < (0.03 if native else 1e-6)
+    assert resolve_precision("fp32") == "fp32"
+    with pytest.raises(NinjaError, match="unknown precision 'fp16'; choose one of auto, fp32, bf16"):
+        resolve_precision("fp16")
+
+
+def test_explicit_bf16_without_native_bf16_warns_once_and_runs(bf16_hardware, caplog):
+    net = trained_like()
+    x = unit(500)
+    bf16_hardware(False)
+    with caplog.at_level("INFO", logger="ninjadesc"):
+        enc = build_encoder(net, "bf16")
+        build_encoder(net, "bf16")
+    warns = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warns) == 1 and "\n" not in warns[0]
+    assert "emulated" in warns[0] and "slower than fp32 here" in warns[0] and "--precision auto" in warns[0]
+    float(warns[0].split("emulated and ")[1].split("×")[0])  # the measured factor
+    assert enc.precision == "bf16"
+    with torch.no_grad():
+        assert 0 < (enc(x) - net(x)).abs().max() < 0.03
+    bf16_hardware(True)
+    caplog.clear()
+    with caplog.at_level("INFO", logger="ninjadesc"):
+        build_encoder(net, "bf16")
+    assert not [r for r in caplog.records if r.levelname == "WARNING"]
+
+
+def test_precision_option_on_the_commands(run_folder, photo_sets, tmp_path, bf16_hardware, caplog):
+    runner = CliRunner()
+    bf16_hardware(False)
+    with caplog.at_level("INFO", logger="ninjadesc"):
+        r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--run", str(run_folder), "--preset",
+                                "tiny", "--precision", "bf16", "--out", str(tmp_path / "b.h5")])
+    assert r.exit_code == 0, r.output
+    assert read_features(tmp_path / "b.h5")[1]["precision"] == "bf16"
+    assert len([m for m in caplog.messages if "bf16 is emulated" in m]) == 1
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--run", str(run_folder), "--preset",
+                            "tiny", "--out", str(tmp_path / "a.h5")])
+    assert r.exit_code == 0, r.output
+    assert read_features(tmp_path / "a.h5")[1]["precision"] == "fp32"  # auto, without native bf16
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--base", "sift", "--preset", "tiny",
+                            "--out", str(tmp_path / "sift.h5")])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(cli, ["convert", "--run", str(run_folder), "--features", str(tmp_path / "sift.h5"),
+                            "--out", str(tmp_path / "c.h5")])
+    assert r.exit_code == 0, r.output
+    assert read_features(tmp_path / "c.h5")[1]["precision"] == "fp32"
+    # a base descriptor has no NinjaNet arithmetic to set
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--base", "sift", "--precision", "fp32",
+                            "--out", str(tmp_path / "x.h5")])
+    assert r.exit_code == 2 and "--precision" in r.output and "--run" in r.output
+    assert not (tmp_path / "x.h5").exists()
+    for cmd in ("extract", "convert", "utility", "attack"):
+        r = runner.invoke(cli, [cmd, "--help"])
+        assert "[default: auto]" in " ".join(r.output.split()), cmd
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--batches", "1e3"], "--batches"), (["--batches", "0,100"], "--batches"), (["--batches", ","], "--batches"),
+    (["--match-sizes", "1000,x"], "--match-sizes"), (["--weights", "sift"], "--weights"),
+    (["--what", "extract"], "--images"), (["--what", "encode,warp"], "--what"), (["--repeats", "0"], "--repeats"),
+    (["--convert-size", "10x"], "--convert-size"), (["--row-seconds", "0"], "--row-seconds")])
+def test_speed_refuses_bad_options_in_one_line(args, option):
+    r = CliRunner().invoke(cli, ["speed", "--preset", "tiny", *args])
+    assert r.exit_code == 2, r.output
+    assert option in r.output and isinstance(r.exception, SystemExit) and "Traceback" not in r.output
 
 
 def test_training_throughput_times_the_joint_step_the_preset_trains():
@@ -247,13 +412,31 @@ def test_training_throughput_times_the_joint_step_the_preset_trains():
     from ninjadesc.config import get_preset
     from ninjadesc.speed import format_report, training_throughput
 
+    import dataclasses
+
+    # the cpu preset's joint stage (Ψ at 0.3 of λ, the utility projection above L_util 0.5, margin 0.5,
+    # residual NinjaNet) at the tiny preset's sizes
+    cpu = get_preset("cpu")
+    assert cpu.joint_stage.utility_projection and cpu.joint_stage.inverse_ratio > 0
+    cpu_joint = {f"joint_stage.{k}": v for k, v in dataclasses.asdict(cpu.joint_stage).items()}
+    cpu_joint.update({"utility_stage.margin": cpu.utility_stage.margin, "ninja.residual": cpu.ninja.residual,
+                      "joint_stage.patch_batch": 64, "joint_stage.image_batch": 3})
+    r = training_throughput(get_preset("tiny").with_overrides(cpu_joint), 1, steps=1)
+    assert r["joint_with_inverse_adversary"] and r["joint_utility_projection"]
+    assert {"cos_adv_util", "adv_to_util", "projected"} <= set(r["joint_theta_step_log"])
+    assert r["joint_theta_step_log"]["inverse_theta"] > 0 and r["joint_theta_step_log"]["recon_theta"] > 0
+    assert r["joint_image_batch"] == 3 and r["joint_patch_batch"] == 64
+    report = format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1}, "training": r})
+    assert "with Ψ's step" in report and "utility projection" in report
+
     for ratio, lam, with_psi in ((0.3, 1.0, True), (0.0, 1.0, False), (0.3, 0.0, False)):
         cfg = get_preset("tiny").with_overrides({"joint_stage.inverse_ratio": ratio, "joint_stage.lam": lam})
         r = training_throughput(cfg, 1, steps=1)
         assert r["joint_with_inverse_adversary"] is with_psi
+        assert not r["joint_utility_projection"] and "projected" not in r["joint_theta_step_log"]
         assert r["attacker_images_per_s"]["per_s"] > 0 and r["joint_images_per_s"]["per_s"] > 0
         report = format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1}, "training": r})
-        assert ("with Ψ's step" in report) is with_psi
+        assert ("with Ψ's step" in report) is with_psi and "utility projection" not in report
     # an fp32 Θ-step under bf16 autocast (joint_stage.theta_amp=false) is timed as such and says so
     cfg = get_preset("tiny").with_overrides({"runtime.amp": "bf16", "joint_stage.theta_amp": False})
     r = training_throughput(cfg, 1, steps=1)
@@ -339,3 +522,24 @@ def test_soften_refuses_bad_input_and_loses_nothing(residual_run, run_folder, tm
     assert (residual_run / "ninjanet.safetensors").read_bytes() == before
     r = CliRunner().invoke(cli, ["soften", "--run", str(run_folder), "--strength", "0.5", "--out", str(tmp_path / "z")])
     assert r.exit_code != 0 and "no gate to soften" in r.output
+
+
+def test_a_run_spec_encodes_with_the_precision_asked(run_folder, bf16_hardware):
+    """utility and attack pass --precision to the descriptor under test; without it (the bench, the
+    library default) a run's NinjaNet stays the eager fp32 reference."""
+    from ninjadesc.evaluation.spec import resolve
+
+    x = unit(400)
+    ref = resolve(str(run_folder))
+    assert ref.encoder is None
+    with torch.no_grad():
+        want = ref.ninjanet(x)
+    bf16_hardware(False)
+    for precision, tol, path in (("auto", 1e-6, "fp32"), ("fp32", 1e-6, "fp32"), ("bf16", 0.03, "bf16")):
+        d = resolve(str(run_folder), precision=precision)
+        assert d.encoder.precision == path
+        got = d.encode(x)
+        err = float((got - want).abs().max())
+        assert got.shape == x.shape and err < tol and (err > 1e-4) == (path == "bf16")
+        assert d.encode(x[:0]).shape == (0, 128)
+    assert torch.equal(resolve("raw:sift", precision="bf16").encode(x), x)  # no NinjaNet, nothing to fold

@@ -25,36 +25,57 @@ from ninjadesc.config import Config
 from ninjadesc.utils import NinjaError, amp_dtype, autocast, environment, progress, write_json
 
 
-def timeit(fn: Callable[[], Any], repeats: int, warmup: int = 1) -> dict[str, float]:
+# The most one row of a table (one path at one size) may take, warm-up included: a row whose
+# first run shows it would take longer is timed on fewer repeats, then on fewer rows, and says so
+ROW_SECONDS = 20.0
+PROBE_ROWS = 8192  # rows of the first, rate-finding run of each encode path (one fp32 chunk)
+
+
+def timeit(fn: Callable[[], Any], repeats: int, warmup: int = 1, budget_s: float | None = None) -> dict[str, float]:
+    """Median, min and max seconds of ``repeats`` calls after ``warmup`` calls; with ``budget_s``
+    the repeats stop once that much time has gone (at least one is timed; a warm-up call that
+    alone takes longer than the budget is the one measurement)."""
+    t0 = time.perf_counter()
+    ts: list[float] = []
     for _ in range(warmup):
+        t = time.perf_counter()
         fn()
-    ts = []
-    for _ in range(repeats):
+        if budget_s is not None and time.perf_counter() - t >= budget_s:
+            ts.append(time.perf_counter() - t)
+            break
+    while len(ts) < repeats and not (ts and budget_s is not None and time.perf_counter() - t0 >= budget_s):
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
-    return {"median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts), "repeats": repeats}
+        if budget_s is not None and time.perf_counter() - t0 + ts[-1] > budget_s:
+            break  # the next repeat would overrun
+    return {"median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts), "repeats": len(ts)}
 
 
 def _rate(t: dict[str, float], n: float) -> dict[str, float]:
     return {"per_s": n / t["median_s"], "per_s_min": n / t["max_s"], "per_s_max": n / t["min_s"], **t}
 
 
-def _mm_roofline(shapes: list[tuple[int, int]], n: int, dtype: torch.dtype, repeats: int,
-                 chunk: int | None = None) -> dict[str, float]:
-    """Bare ``torch.mm`` of the given ``(in, out)`` shapes on ``n`` rows (in ``chunk``-row pieces
-    when given, the activations then staying in cache): what the matrix products alone cost."""
-    rows = min(n, chunk) if chunk else n
+def _mm_roofline(shapes: list[tuple[int, int]], dtype: torch.dtype,
+                 chunk: int | None = None) -> Callable[[int], Callable[[], None]]:
+    """Bare ``torch.mm`` of the given ``(in, out)`` shapes: ``make(n)`` gives a call that runs them
+    on ``n`` rows (in ``chunk``-row pieces when given, the activations then staying in cache) —
+    what the matrix products alone cost."""
     ws = [torch.randn(i, o).to(dtype) for i, o in shapes]
-    bufs = {i: torch.randn(rows, i).to(dtype) for i, _ in shapes}
-    reps = -(-n // rows)
 
-    def mm():
-        for _ in range(reps):
-            for (i, _), w in zip(shapes, ws):
-                torch.mm(bufs[i], w)
+    def make(n: int) -> Callable[[], None]:
+        rows = min(n, chunk) if chunk else n
+        bufs = {i: torch.randn(rows, i).to(dtype) for i, _ in shapes}
+        reps = -(-n // rows)
 
-    return _rate(timeit(mm, repeats), reps * rows)
+        def mm():
+            for _ in range(reps):
+                for (i, _), w in zip(shapes, ws):
+                    torch.mm(bufs[i], w)
+
+        return mm
+
+    return make
 
 
 def _onnx_session(net: torch.nn.Module, folder: Path):
@@ -73,39 +94,76 @@ def _onnx_session(net: torch.nn.Module, folder: Path):
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
-def encode_throughput(batches: list[int], repeats: int, tmp: Path) -> dict[str, Any]:
-    """NinjaNet encoding, descriptors/s, per path and batch; rooflines of the folded shapes."""
-    from ninjadesc.models.inference import CHUNK_ROWS, FoldedNinjaNet
+def _time_row(make: Callable[[int], Callable[[], Any]], n: int, repeats: int, probe_rate: float,
+              row_s: float) -> dict[str, Any]:
+    """Descriptors/s of ``make(rows)`` for a batch of ``n``: on all ``n`` rows when the probe's
+    rate says a warm-up and one repeat fit in ``row_s`` (with as many of the ``repeats`` as fit),
+    else on as many rows as do (at least a probe's)."""
+    fit = int(row_s * probe_rate / 2)  # rows whose warm-up + one repeat take row_s
+    rows = min(n, max(min(n, PROBE_ROWS), fit))
+    t = timeit(make(rows), repeats, budget_s=row_s)
+    return {**_rate(t, rows), "rows_timed": rows}
+
+
+def encode_throughput(cfg: Config, batches: list[int], repeats: int, tmp: Path,
+                      row_s: float = ROW_SECONDS) -> dict[str, Any]:
+    """NinjaNet encoding (the preset's architecture), descriptors/s, per path and batch; rooflines
+    of the folded shapes. Each path's first run, on :data:`PROBE_ROWS` rows after a warm-up, gives
+    its rate, from which every row is kept within ``row_s``. Where bf16 products run slower than
+    fp32 ones bf16 is emulated, and its paths keep their probe's rate at every batch. The ``auto``
+    row repeats the figures of the path that ``--precision auto`` runs here."""
+    from ninjadesc.models.inference import CHUNK_ROWS, FoldedNinjaNet, native_bf16, resolve_precision
     from ninjadesc.models.ninjanet import NinjaNet
 
-    net = NinjaNet().eval()
+    net = NinjaNet.from_conf(cfg.ninja).eval()
     folded = {p: FoldedNinjaNet.from_ninjanet(net, p) for p in ("fp32", "bf16")}
     shapes = folded["fp32"].shapes()
     sess = _onnx_session(net, tmp)
-    rows, cache = [], []
-    for n in progress(batches, desc="encode", unit="batch"):
-        x = torch.nn.functional.normalize(torch.randn(n, 128), dim=1)
-        xn = x.numpy()
-        with torch.no_grad():
-            t = {"eager_fp32": timeit(lambda: net(x), repeats),
-                 "folded_fp32": timeit(lambda: folded["fp32"](x), repeats),
-                 "folded_bf16": timeit(lambda: folded["bf16"](x), repeats)}
-            if sess is not None:
-                t["onnxruntime"] = timeit(lambda: sess.run(None, {"descriptors": xn}), repeats)
-            t["mm_fp32"] = _mm_roofline(shapes, n, torch.float32, repeats)
-            t["mm_bf16"] = _mm_roofline(shapes, n, torch.bfloat16, repeats)
-            for dt, name in ((torch.float32, "mm_fp32"), (torch.bfloat16, "mm_bf16")):
-                cache.append({"batch": n, "path": f"{name}_chunked", "chunk_rows": CHUNK_ROWS,
-                              **_mm_roofline(shapes, n, dt, repeats, CHUNK_ROWS)})
-        r = {p: (v if "per_s" in v else _rate(v, n)) for p, v in t.items()}
-        for p, v in r.items():
-            rows.append({"batch": n, "path": p, **v, "vs_mm_fp32": v["per_s"] / r["mm_fp32"]["per_s"],
-                         "vs_mm_bf16": v["per_s"] / r["mm_bf16"]["per_s"]})
+    xs = torch.nn.functional.normalize(torch.randn(max(batches), 128), dim=1)
+
+    def on_rows(f: Callable[[torch.Tensor], Any], numpy: bool = False) -> Callable[[int], Callable[[], Any]]:
+        def make(n: int) -> Callable[[], Any]:
+            x = xs[:n].numpy() if numpy else xs[:n]
+            return lambda: f(x)
+        return make
+
+    paths: dict[str, Callable[[int], Callable[[], Any]]] = {
+        "eager_fp32": on_rows(net), "folded_fp32": on_rows(folded["fp32"]), "folded_bf16": on_rows(folded["bf16"])}
+    if sess is not None:
+        paths["onnxruntime"] = on_rows(lambda x: sess.run(None, {"descriptors": x}), numpy=True)
+    paths["mm_fp32"] = _mm_roofline(shapes, torch.float32)
+    paths["mm_bf16"] = _mm_roofline(shapes, torch.bfloat16)
+    chunked = {f"mm_{p}_chunked": _mm_roofline(shapes, dt, CHUNK_ROWS[p])
+               for p, dt in (("fp32", torch.float32), ("bf16", torch.bfloat16))}
+    with torch.no_grad():
+        probe = {}
+        for name, make in progress({**paths, **chunked}.items(), desc="probe", unit="path"):
+            k = min(PROBE_ROWS, max(batches))
+            probe[name] = {**_rate(timeit(make(k), 1), k), "rows_timed": k}
+        emulated = probe["mm_bf16"]["per_s"] < probe["mm_fp32"]["per_s"]  # native bf16 units beat fp32
+        rows, cache = [], []
+        for n in progress(batches, desc="encode", unit="batch"):
+            r = {}
+            for name, make in {**paths, **chunked}.items():
+                slow = emulated and "bf16" in name
+                # an emulated path's rate is its probe's (more rows would only cost time)
+                t = probe[name] if slow else _time_row(make, n, repeats, probe[name]["per_s"], row_s)
+                v = {"batch": n, "path": name, "emulated": slow, **t, "shortened": t["rows_timed"] < n}
+                (cache if name in chunked else rows).append(v)
+                r[name] = v
+            ceiling = max(r["mm_fp32"]["per_s"], r["mm_bf16"]["per_s"])
+            for v in (x for x in rows if x["batch"] == n):
+                v.update(vs_mm_fp32=v["per_s"] / r["mm_fp32"]["per_s"], vs_mm_bf16=v["per_s"] / r["mm_bf16"]["per_s"],
+                         vs_ceiling=v["per_s"] / ceiling)
+    auto = f"folded_{resolve_precision('auto')}"
+    for v in [x for x in rows if x["path"] == auto]:
+        rows.append({**v, "path": "auto", "chose": auto})
     return {"shapes": shapes, "chunk_rows": CHUNK_ROWS, "onnxruntime": sess is not None, "rows": rows,
-            "cache_roofline": cache}
+            "cache_roofline": cache, "auto": auto, "bf16_emulated": emulated, "native_bf16": native_bf16(),
+            "row_seconds": row_s, "residual": bool(cfg.ninja.residual)}
 
 
-def match_throughput(sizes: list[int], repeats: int) -> list[dict[str, Any]]:
+def match_throughput(sizes: list[int], repeats: int, row_s: float = ROW_SECONDS) -> list[dict[str, Any]]:
     """Mutual nearest neighbours of two (N, 128) unit sets, fp32 and bf16 similarities: image pairs
     per second, and (bf16) the share of fp32's matches kept on correlated random descriptors."""
     from ninjadesc.evaluation.mma import mutual_nn
@@ -127,14 +185,15 @@ def match_throughput(sizes: list[int], repeats: int) -> list[dict[str, Any]]:
                 return torch.stack([i[keep], n12[keep]], 1)
 
             got = {tuple(m) for m in mnn().tolist()}
-            rows.append({"n": n, "precision": name, **_rate(timeit(mnn, repeats), 1),
+            rows.append({"n": n, "precision": name, **_rate(timeit(mnn, repeats, budget_s=row_s), 1),
                          "matches": len(got), "kept_share_of_fp32": len(ref & got) / max(len(ref), 1)})
     return rows
 
 
-def convert_throughput(n_images: int, per_image: int, tmp: Path) -> dict[str, Any]:
+def convert_throughput(n_images: int, per_image: int, tmp: Path, bf16: bool = True) -> dict[str, Any]:
     """``convert`` on a generated feature file (``n_images × per_image`` random unit descriptors),
-    in a fresh process so that its peak memory is the conversion's own."""
+    in a fresh process so that its peak memory is the conversion's own: fp32, and bf16 unless
+    ``bf16`` is False (where it is emulated: it would only take long)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -151,11 +210,12 @@ def convert_throughput(n_images: int, per_image: int, tmp: Path) -> dict[str, An
 
     write_features(src, items(), {"base": "sift", "weights_id": "", "ninjadesc_version": "speed"})
     with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
-        res = pool.submit(_convert_child, str(src), str(tmp / "converted.h5"), torch.get_num_threads()).result()
+        res = pool.submit(_convert_child, str(src), str(tmp / "converted.h5"), torch.get_num_threads(),
+                          ("fp32", "bf16") if bf16 else ("fp32",)).result()
     return {"file_mib": src.stat().st_size / 2**20, **res}
 
 
-def _convert_child(src: str, out: str, threads: int) -> dict[str, Any]:
+def _convert_child(src: str, out: str, threads: int, precisions: tuple[str, ...]) -> dict[str, Any]:
     from ninjadesc.features.convert import convert_file, peak_rss_mib
     from ninjadesc.models.inference import FoldedNinjaNet
     from ninjadesc.models.ninjanet import NinjaNet
@@ -163,7 +223,7 @@ def _convert_child(src: str, out: str, threads: int) -> dict[str, Any]:
     torch.set_num_threads(threads)
     before = peak_rss_mib()
     res = {}
-    for p in ("fp32", "bf16"):
+    for p in precisions:
         enc = FoldedNinjaNet.from_ninjanet(NinjaNet().eval(), p)
         res[p] = convert_file(src, out, enc, 128, {"base": "sift", "precision": p})
     return {"peak_rss_mib_before": before, **res}
@@ -186,59 +246,77 @@ def extraction_throughput(cfg: Config, images: list[Path], bases: dict[str, str 
 
 
 def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
-    """Attacker steps and joint steps (Θ-, Φ- and, where the preset has it, Ψ-step) on random maps of the
-    preset's shapes (images/s)."""
-    from ninjadesc.losses import ReconstructionLoss
+    """Attacker steps, and stage 3's joint steps as the preset trains them (images/s), on random
+    maps of the preset's shapes: the Θ-step with the preset's L_util settings, adversaries (Φ, and
+    Ψ where ``joint_stage.inverse_ratio`` gives it a weight), utility projection and precision,
+    then ``joint_stage.phi_steps`` Φ-steps and the Ψ-step — the stage's own step functions with the
+    arguments :func:`~ninjadesc.training.stages.stage_joint` gives them."""
+    from ninjadesc.inverter import recon_loss_from_config
     from ninjadesc.models.inverse import INVERSE_LR, InverseMLP
-    from ninjadesc.models.inversion import build_inversion
+    from ninjadesc.models.inversion import build_inversion, invert
     from ninjadesc.models.ninjanet import NinjaNet
-    from ninjadesc.models.perceptual import build_perceptual
-    from ninjadesc.training.stages import (MultiForward, inverse_weight, phi_step, psi_step, theta_step,
-                                           theta_step_amp)
+    from ninjadesc.training.stages import (MultiForward, inverse_weight, joint_lr, phi_step, psi_step, theta_step,
+                                           theta_step_amp, utility_terms)
 
     dev = torch.device("cpu")
     amp = amp_dtype(cfg.runtime.amp, dev)
-    s, k, b = cfg.images.size, cfg.keypoints.max_keypoints, cfg.attack.batch
-    batch = {"image": torch.rand(b, 3, s, s), "px": torch.randint(0, s, (b, k, 2)),
-             "desc": torch.nn.functional.normalize(torch.randn(b, k, 128), dim=-1),
-             "valid": torch.ones(b, k, dtype=torch.bool)}
-    recon = ReconstructionLoss(build_perceptual(cfg.recon.perceptual, cfg.recon.weights), cfg.recon.perceptual_weight)
-    phi = build_inversion(cfg.attack.arch, 128, cfg.attack.widths).to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(phi.parameters(), lr=1e-3)
-    ninja = NinjaNet.from_conf(cfg.ninja)
-    opt_t = torch.optim.Adam(ninja.parameters(), lr=1e-4)
-    pa = torch.nn.functional.normalize(torch.randn(cfg.joint_stage.patch_batch, 128), dim=1)
-    pp = torch.nn.functional.normalize(pa + 0.2 * torch.randn_like(pa), dim=1)
+    jc = cfg.joint_stage
+    s, k = cfg.images.size, cfg.keypoints.max_keypoints
+
+    def maps(b: int) -> dict[str, torch.Tensor]:
+        return {"image": torch.rand(b, 3, s, s), "px": torch.randint(0, s, (b, k, 2)),
+                "desc": torch.nn.functional.normalize(torch.randn(b, k, cfg.ninja.dim), dim=-1),
+                "valid": torch.ones(b, k, dtype=torch.bool)}
+
+    recon = recon_loss_from_config(cfg, dev)
+    att_batch = maps(cfg.attack.batch)
+    attacker = build_inversion(cfg.attack.arch, cfg.ninja.dim, cfg.attack.widths).to(memory_format=torch.channels_last)
+    opt_att = torch.optim.Adam(attacker.parameters(), lr=cfg.attack.lr)
 
     def attacker_steps():
-        from ninjadesc.models.inversion import invert
-
         for _ in range(steps):
             with autocast(dev, amp):
-                loss, _ = recon(invert(phi, batch["px"], batch["desc"], batch["valid"], s), batch["image"])
-            opt.zero_grad()
+                loss, _ = recon(invert(attacker, att_batch["px"], att_batch["desc"], att_batch["valid"], s),
+                                att_batch["image"])
+            opt_att.zero_grad()
             loss.backward()
-            opt.step()
+            opt_att.step()
 
-    lam = cfg.joint_stage.lam
+    # stage 3's networks and settings (stage_joint): Φ is stage 2's inversion network
+    lam, lr = jc.lam, joint_lr(cfg)
+    ninja = NinjaNet.from_conf(cfg.ninja)
+    phi = build_inversion(cfg.inversion.arch, cfg.ninja.dim, cfg.inversion.widths)
+    opt_t = torch.optim.Adam(ninja.parameters(), lr=lr)
+    opt_phi = torch.optim.Adam(phi.parameters(), lr=jc.lr_phi if jc.lr_phi is not None else lr)
     mu = inverse_weight(cfg, lam)  # as stage 3 weighs Ψ; no Ψ without it
-    psi = InverseMLP(128) if mu else None
+    psi = InverseMLP(cfg.ninja.dim) if mu else None
     opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
-
     theta_amp = theta_step_amp(cfg, amp)  # as stage 3 runs the Θ-step's pass through Φ
+    terms = utility_terms(cfg)
+    pa = torch.nn.functional.normalize(torch.randn(jc.patch_batch, cfg.ninja.dim), dim=1)
+    pp = torch.nn.functional.normalize(pa + 0.2 * torch.randn_like(pa), dim=1)
+    joint_batches = [maps(jc.image_batch) for _ in range(jc.phi_steps)]
+    theta = MultiForward(ninja)
+    last: dict[str, float] = {}
 
     def joint_steps():
         for _ in range(steps):
-            theta_step(ninja, MultiForward(ninja), phi, opt_t, lam, pa, pp, batch, recon, s, theta_amp, psi, mu)
-            phi_step(ninja, phi, phi, opt, batch, recon, s, amp)
+            last.update(theta_step(ninja, theta, phi, opt_t, lam, pa, pp, joint_batches[0], recon, s, theta_amp,
+                                   psi, mu, terms=terms, project=bool(jc.utility_projection),
+                                   floor=jc.projection_floor))
+            for b in joint_batches:
+                phi_step(ninja, phi, phi, opt_phi, b, recon, s, amp)
             if psi is not None:
-                psi_step(ninja, psi, opt_psi, batch)
+                psi_step(ninja, psi, opt_psi, joint_batches[0])
 
-    att = _rate(timeit(attacker_steps, repeats), steps * b)
-    joint = _rate(timeit(joint_steps, repeats), steps * b)
-    return {"amp": str(amp).replace("torch.", "") if amp else "fp32", "batch": b, "map_size": s,
+    att = _rate(timeit(attacker_steps, repeats), steps * cfg.attack.batch)
+    joint = _rate(timeit(joint_steps, repeats), steps * jc.image_batch)
+    return {"amp": str(amp).replace("torch.", "") if amp else "fp32", "batch": cfg.attack.batch, "map_size": s,
+            "joint_image_batch": jc.image_batch, "joint_patch_batch": jc.patch_batch, "joint_phi_steps": jc.phi_steps,
             "attacker_images_per_s": att, "joint_images_per_s": joint, "joint_with_inverse_adversary": psi is not None,
-            "joint_theta_step_amp": theta_amp is not None}
+            "joint_theta_step_amp": theta_amp is not None,
+            # what the last timed Θ-step did: its diagnostics exist only where it projected
+            "joint_utility_projection": "projected" in last, "joint_theta_step_log": dict(last)}
 
 
 SECTIONS = ("encode", "match", "extract", "train", "convert")
@@ -246,25 +324,32 @@ SECTIONS = ("encode", "match", "extract", "train", "convert")
 
 def main(cfg: Config, out: Path | None, images: list[Path], bases: dict[str, str | None], batches: list[int],
          repeats: int, what: tuple[str, ...] = SECTIONS, match_sizes: tuple[int, ...] = (1000, 2000, 4000, 8000),
-         convert_size: tuple[int, int] = (1000, 1024)) -> dict[str, Any]:
+         convert_size: tuple[int, int] = (1000, 1024), row_s: float = ROW_SECONDS) -> dict[str, Any]:
+    """Every section in ``what``; ``row_s`` bounds each row of the encode and match tables."""
     import tempfile
+
+    from ninjadesc.models.inference import native_bf16
 
     bad = set(what) - set(SECTIONS)
     if bad:
         raise NinjaError(f"unknown speed section(s) {', '.join(sorted(bad))}; choose from {', '.join(SECTIONS)}")
+    if "extract" in what and not images:
+        raise NinjaError("the extract section times photos: give --images DIR, or leave extract out of --what")
     res: dict[str, Any] = {"preset": cfg.preset, "environment": environment(), "sections": list(what)}
     with tempfile.TemporaryDirectory(prefix="ninjadesc-speed-") as tmp:
         if "encode" in what:
-            enc = encode_throughput(batches, repeats, Path(tmp))
+            enc = encode_throughput(cfg, batches, repeats, Path(tmp), row_s)
             res["encode"], res["encode_info"] = enc.pop("rows"), enc
         if "match" in what:
-            res["match"] = match_throughput(list(match_sizes), repeats)
-        if "extract" in what and images:
+            res["match"] = match_throughput(list(match_sizes), repeats, row_s)
+        if "extract" in what:
             res["extraction"] = extraction_throughput(cfg, images, bases, repeats)
         if "train" in what:
             res["training"] = training_throughput(cfg, repeats)
         if "convert" in what:
-            res["convert"] = convert_throughput(*convert_size, Path(tmp))
+            # bf16 where the encode section found it native (or, without it, where the CPU says so)
+            bf16 = not res["encode_info"]["bf16_emulated"] if "encode_info" in res else native_bf16()
+            res["convert"] = convert_throughput(*convert_size, Path(tmp), bf16)
     if out is not None:
         write_json(out, res)
     return res
@@ -273,22 +358,37 @@ def main(cfg: Config, out: Path | None, images: list[Path], bases: dict[str, str
 def format_report(res: dict[str, Any]) -> str:
     lines = [f"preset {res['preset']} on {res['environment']['cpu']} ({res['environment']['torch_threads']} threads)"]
     if "encode" in res:
+        info = res["encode_info"]
         paths = list(dict.fromkeys(r["path"] for r in res["encode"]))
         batches = list(dict.fromkeys(r["batch"] for r in res["encode"]))
         get = {(r["batch"], r["path"]): r for r in res["encode"]}
-        lines += ["", "NinjaNet encoding, descriptors/s (median of the repeats; min–max in the JSON), and the "
-                  "share of the bare-matmul rooflines (folded shapes):",
-                  f"{'path':<30}" + "".join(f"{b:>10}" for b in batches)]
+
+        def cell(r: dict[str, Any], key: str = "per_s", fmt: str = ".3g") -> str:
+            mark = "†" if r.get("emulated") else "*" if r.get("shortened") else ""
+            return f"{format(r[key], fmt) + mark:>11}"
+
+        lines += ["", f"NinjaNet encoding ({'residual' if info.get('residual') else 'plain'} NinjaNet), descriptors/s "
+                  "(median of the repeats; min–max in the JSON), and the share of the bare-matmul rooflines "
+                  "(folded shapes):", f"{'path':<30}" + "".join(f"{b:>11}" for b in batches)]
         for p in paths:
-            lines.append(f"{p:<30}" + "".join(f"{get[b, p]['per_s']:>10.3g}" for b in batches))
-        for p, ref in (("folded_fp32", "mm_fp32"), ("folded_bf16", "mm_bf16"), ("onnxruntime", "mm_fp32")):
+            label = f"auto = {info['auto']}" if p == "auto" else p
+            lines.append(f"{label:<30}" + "".join(cell(get[b, p]) for b in batches))
+        for p, ref in (("folded_fp32", "mm_fp32"), ("folded_bf16", "mm_bf16"), ("onnxruntime", "mm_fp32"),
+                       ("auto", "ceiling")):
             if (batches[0], p) in get:
-                lines.append(f"{p + ' / ' + ref:<30}" + "".join(f"{get[b, p]['vs_' + ref]:>10.2f}" for b in batches))
-        cache = {(r["batch"], r["path"]): r for r in res["encode_info"]["cache_roofline"]}
+                lines.append(f"{p + ' / ' + ref:<30}" + "".join(cell(get[b, p], 'vs_' + ref, '.2f') for b in batches))
+        cache = {(r["batch"], r["path"]): r for r in info["cache_roofline"]}
         for ref in ("mm_fp32", "mm_bf16"):
             p = "folded_" + ref[3:]
             lines.append(f"{p + ' / ' + ref + ' in cache':<30}" + "".join(
-                f"{get[b, p]['per_s'] / cache[b, ref + '_chunked']['per_s']:>10.2f}" for b in batches))
+                f"{get[b, p]['per_s'] / cache[b, ref + '_chunked']['per_s']:>11.2f}" for b in batches))
+        lines.append(f"ceiling = the faster of mm_fp32 and mm_bf16; --precision auto runs {info['auto']} here")
+        if any(r.get("emulated") for r in res["encode"]):
+            lines.append(f"† bf16 is emulated on this CPU (bf16 products slower than fp32 ones; no AVX512-BF16/AMX): "
+                         f"timed once on {PROBE_ROWS} rows, that rate shown at every batch")
+        if any(r.get("shortened") and not r.get("emulated") for r in res["encode"]):
+            lines.append(f"* timed on fewer rows to keep each row within {info['row_seconds']:g} s "
+                         "(rows_timed in the JSON)")
     if "match" in res:
         lines += ["", "mutual-NN matching (N×N), ms per image pair [min–max]:"]
         for r in res["match"]:
@@ -308,6 +408,7 @@ def format_report(res: dict[str, Any]) -> str:
                   f"  attacker step {a['per_s']:.1f} images/s [{a['per_s_min']:.1f}–{a['per_s_max']:.1f}]",
                   f"  joint step    {j['per_s']:.1f} images/s [{j['per_s_min']:.1f}–{j['per_s_max']:.1f}]"
                   + (" (with Ψ's step)" if t.get("joint_with_inverse_adversary") else "")
+                  + (" (utility projection)" if t.get("joint_utility_projection") else "")
                   + (" (the Θ-step's pass through Φ in fp32)"
                      if t["amp"] != "fp32" and t.get("joint_theta_step_amp") is False else "")]
     if "convert" in res:
@@ -315,7 +416,11 @@ def format_report(res: dict[str, Any]) -> str:
         lines += ["", f"convert, generated file of {c['fp32']['descriptors']} descriptors in {c['fp32']['images']} "
                   f"images ({c['file_mib']:.0f} MiB):"]
         for p in ("fp32", "bf16"):
-            lines.append(f"  {p}: {c[p]['seconds']:.1f} s, {c[p]['descriptors_per_s']:.3g} descriptors/s")
-        lines.append(f"  peak memory {c['bf16']['peak_rss_mib']:.0f} MiB (the process after imports: "
+            if p in c:
+                lines.append(f"  {p}: {c[p]['seconds']:.1f} s, {c[p]['descriptors_per_s']:.3g} descriptors/s")
+            else:
+                lines.append(f"  {p}: not timed (emulated on this CPU)")
+        last = c["bf16" if "bf16" in c else "fp32"]
+        lines.append(f"  peak memory {last['peak_rss_mib']:.0f} MiB (the process after imports: "
                      f"{c['peak_rss_mib_before']:.0f} MiB)")
     return "\n".join(lines) + "\n"

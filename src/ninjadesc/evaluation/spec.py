@@ -51,6 +51,7 @@ class Descriptor:
     ninjanet: NinjaNet | None = None
     features: FeatureFile | None = None
     run: Path | None = None
+    encoder: torch.nn.Module | None = None  # the folded NinjaNet ``--precision`` chose (None: eager fp32)
 
     @property
     def label(self) -> str:
@@ -66,6 +67,8 @@ class Descriptor:
     def encode(self, base_desc: torch.Tensor) -> torch.Tensor:
         if self.kind == "kponly":
             return constant_descriptor(base_desc.shape[-1]).expand_as(base_desc).clone()
+        if self.encoder is not None:
+            return self.encoder(base_desc.to(next(self.encoder.parameters()).device)).to(base_desc.device)
         if self.ninjanet is not None:
             return self.ninjanet.encode(base_desc)
         return base_desc
@@ -156,8 +159,11 @@ def load_run(run: str | Path, device: torch.device | str = "cpu",
     return cfg, base, net.to(device).eval()
 
 
-def resolve(spec: str, weights: str | Path | None = None, device: torch.device | str = "cpu") -> Descriptor:
-    """Parse a SPEC (see module docstring) into a :class:`Descriptor`."""
+def resolve(spec: str, weights: str | Path | None = None, device: torch.device | str = "cpu",
+            precision: str | None = None) -> Descriptor:
+    """Parse a SPEC (see module docstring) into a :class:`Descriptor`. ``precision`` (fp32 | bf16 |
+    auto, :func:`ninjadesc.models.inference.build_encoder`) runs a run's NinjaNet folded; None runs
+    it eager in fp32, the reference."""
     spec = spec.strip()
     if spec == "mean-image":
         return Descriptor(spec, "mean-image")
@@ -172,7 +178,12 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
     path = Path(rest if kind == "run" else spec)
     if path.is_dir():
         _, base, net = load_run(path, device, weights)
-        return Descriptor(spec, "run", base=base, ninjanet=net, run=path)
+        enc = None
+        if precision is not None:
+            from ninjadesc.models.inference import build_encoder
+
+            enc = build_encoder(net, precision, device)
+        return Descriptor(spec, "run", base=base, ninjanet=net, run=path, encoder=enc)
     raise NinjaError(f"cannot understand descriptor {spec!r}: use raw:NAME, kponly:NAME, file:PATH.h5, "
                      f"mean-image or a training run folder")
 

@@ -11,11 +11,19 @@ two BatchNorms become five Linears with the same multiply count (262,144 per des
 ``FoldedNinjaNet`` runs that chain in fp32 or bf16 (weights and activations in bf16, bias added
 in the matrix product, the residual sum and the normalisation in fp32) over row chunks small
 enough that the activations stay in cache between layers.
+
+``--precision auto`` (:func:`resolve_precision`, the commands' default) is bf16 where the hardware
+multiplies bf16 natively (:func:`native_bf16`: a GPU with bf16, a CPU with AVX512-BF16 or AMX —
+the same check as ``runtime.amp: auto``) and fp32 elsewhere, where bf16 is emulated and several
+times slower; an explicit ``bf16`` there still runs, with one warning that names the measured
+slowdown. :func:`build_encoder` is the one place the commands build their encoder.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -23,13 +31,18 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ninjadesc import utils
 from ninjadesc.utils import NinjaError
 
+log = logging.getLogger("ninjadesc")
+
 PRECISIONS = ("fp32", "bf16")
+PRECISION_CHOICES = ("auto", *PRECISIONS)  # what the commands' --precision takes
+DEFAULT_PRECISION = "auto"
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-# Rows per chunk: 8192 × 256 bf16 activations are 4 MiB, two cores' L2 caches. Chosen by timing
-# 1k–32k on two cores: fp32 was flat from 1k to 8k, bf16 fastest at 8k (noisy above).
-CHUNK_ROWS = 8192
+# Rows per chunk, per precision: 8192 × 256 bf16 activations are 4 MiB, two cores' L2 caches.
+# Chosen by timing on two cores (docs/speed.md): bf16 fastest at 8k; fp32 TBD
+CHUNK_ROWS = {"fp32": 8192, "bf16": 8192}
 ONNX_OPSET = 18
 
 
@@ -99,11 +112,12 @@ class FoldedNinjaNet(nn.Module):
     the matrix products in bf16. Build with :meth:`from_ninjanet`."""
 
     def __init__(self, layers: list[Layer], residual: bool,
-                 precision: str = "fp32", chunk_rows: int = CHUNK_ROWS):
+                 precision: str = "fp32", chunk_rows: int | None = None):
         super().__init__()
         if precision not in PRECISIONS:
             raise NinjaError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
-        self.precision, self.residual, self.chunk_rows = precision, residual, chunk_rows
+        self.precision, self.residual = precision, residual
+        self.chunk_rows = chunk_rows or CHUNK_ROWS[precision]
         self.dim = layers[0][0].shape[1]
         dt = DTYPES[precision]
         self.weights = nn.ParameterList([nn.Parameter(w.contiguous().to(dt), requires_grad=False)  # (out, in)
@@ -112,7 +126,7 @@ class FoldedNinjaNet(nn.Module):
         self.relus = [r for _, _, r in layers]
 
     @classmethod
-    def from_ninjanet(cls, net: nn.Module, precision: str = "fp32", chunk_rows: int = CHUNK_ROWS) -> FoldedNinjaNet:
+    def from_ninjanet(cls, net: nn.Module, precision: str = "fp32", chunk_rows: int | None = None) -> FoldedNinjaNet:
         return cls(fold(net), bool(getattr(net, "residual", False)), precision, chunk_rows).eval()
 
     def shapes(self) -> list[tuple[int, int]]:
@@ -141,6 +155,8 @@ class FoldedNinjaNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 2 or x.shape[-1] != self.dim:
             raise NinjaError(f"NinjaNet expects (N, {self.dim}) descriptors, got {tuple(x.shape)}")
+        if x.shape[0] == 0:
+            return x.new_zeros(0, self.dim, dtype=torch.float32)
         if x.shape[0] <= self.chunk_rows:
             return self.block(x)
         out = torch.empty(x.shape[0], self.dim, dtype=torch.float32, device=x.device)
@@ -169,6 +185,68 @@ def _fused_builds(dtype: torch.dtype) -> bool:
     return True
 
 
+# --------------------------------------------------------------------------- choosing the path
+def native_bf16(device: torch.device | str = "cpu") -> bool:
+    """Whether ``device`` multiplies bf16 natively: a CUDA GPU that supports bf16, or a CPU with
+    AVX512-BF16 or AMX (:func:`ninjadesc.utils.cpu_supports_bf16`, the check ``runtime.amp: auto``
+    makes; elsewhere oneDNN emulates bf16, several times slower than fp32)."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return utils.cpu_supports_bf16()
+
+
+@functools.cache
+def _auto_precision(device: str) -> str:
+    """``auto`` on ``device``, decided and logged once per process."""
+    if native_bf16(device):
+        p, why = "bf16", "native bf16 matrix units"
+    else:
+        p, why = "fp32", "no native bf16 here (no AVX512-BF16/AMX), so bf16 would be emulated"
+    log.info("--precision auto: folded %s NinjaNet on %s (%s)", p, device, why)
+    return p
+
+
+def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:
+    """The folded path (``fp32`` | ``bf16``) that ``--precision`` names on ``device``: ``auto`` is
+    bf16 where :func:`native_bf16` holds, else fp32."""
+    if precision not in PRECISION_CHOICES:
+        raise NinjaError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISION_CHOICES)}")
+    return _auto_precision(str(torch.device(device))) if precision == "auto" else precision
+
+
+@functools.cache
+def _warn_emulated(shapes: tuple[tuple[int, int], ...], device: str) -> None:
+    """One warning per process for an explicit bf16 on hardware that emulates it, with the slowdown
+    measured on this network's shapes (2,048 descriptors per path, after one warm-up each)."""
+    torch.manual_seed(0)
+    layers = [(torch.randn(o, i, dtype=torch.float64) / i ** 0.5, torch.zeros(o, dtype=torch.float64), True)
+              for i, o in shapes]
+    x = F.normalize(torch.randn(2048, shapes[0][0]), dim=1).to(device)
+    rate = {}
+    for p in PRECISIONS:
+        enc = FoldedNinjaNet(layers, False, p).to(device)
+        enc(x[:64])
+        t = time.perf_counter()
+        enc(x)
+        rate[p] = len(x) / (time.perf_counter() - t)
+    log.warning("--precision bf16: %s has no native bf16 (no AVX512-BF16/AMX), so bf16 is emulated and %.1f× "
+                "slower than fp32 here (measured on 2,048 descriptors); --precision auto picks the fast path",
+                "this CPU" if device == "cpu" else device, rate["fp32"] / rate["bf16"])
+
+
+def build_encoder(net: nn.Module, precision: str = DEFAULT_PRECISION, device: torch.device | str = "cpu",
+                  chunk_rows: int | None = None) -> FoldedNinjaNet:
+    """The folded NinjaNet that ``--precision`` names, on ``device`` (``auto``: see
+    :func:`resolve_precision`); ``encoder.precision`` is the path it runs. An explicit ``bf16``
+    where it is emulated warns once and still runs."""
+    p = resolve_precision(precision, device)
+    enc = FoldedNinjaNet.from_ninjanet(net, p, chunk_rows).to(device)
+    if p == "bf16" and precision == "bf16" and not native_bf16(device):
+        _warn_emulated(tuple(enc.shapes()), str(torch.device(device)))
+    return enc
+
+
 class _OnnxGraph(nn.Module):
     """The unchunked fp32 graph (chunking is the runtime's business)."""
 
@@ -195,7 +273,12 @@ def export_onnx(net: nn.Module, out: str | Path, metadata: dict[str, str] | None
     graph = _OnnxGraph(folded).eval()
     example = F.normalize(torch.randn(8, folded.dim), dim=-1)
     tmp = out.with_name(f".{out.name}.tmp")
+    # the exporter's graph passes log a line per node at INFO: keep them out of the user's log
+    quiet = {n: logging.getLogger(n) for n in ("onnxscript", "onnx_ir")}
+    levels = {n: lg.level for n, lg in quiet.items()}
     try:
+        for lg in quiet.values():
+            lg.setLevel(logging.WARNING)
         with torch.no_grad():
             torch.onnx.export(graph, (example,), str(tmp), dynamo=True, opset_version=opset,
                               input_names=["descriptors"], output_names=["ninjadesc"],
@@ -209,6 +292,8 @@ def export_onnx(net: nn.Module, out: str | Path, metadata: dict[str, str] | None
         onnx.save(model, str(tmp))
         tmp.replace(out)
     finally:
+        for n, lg in quiet.items():
+            lg.setLevel(levels[n])
         for f in (tmp, tmp.with_name(tmp.name + ".data")):
             if f.exists():
                 f.unlink()
