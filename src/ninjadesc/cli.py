@@ -21,7 +21,7 @@ from ninjadesc.config import PRESETS, Config, load_config
 from ninjadesc.models.inference import DEFAULT_PRECISION, PRECISION_CHOICES
 from ninjadesc.speed import ROW_SECONDS as SPEED_ROW_SECONDS
 from ninjadesc.speed import SECTIONS as SPEED_SECTIONS
-from ninjadesc.utils import NinjaError, environment, resolve_device, seed_everything, setup_logging
+from ninjadesc.utils import NinjaError, environment, refuse_existing, resolve_device, seed_everything, setup_logging
 
 log = logging.getLogger("ninjadesc")
 
@@ -140,6 +140,9 @@ PRECISION_OPTION = click.option("--precision", type=click.Choice(PRECISION_CHOIC
                                      "or auto (bf16 where the CPU/GPU has native bf16, else fp32)")
 
 
+OVERWRITE_OPTION = click.option("--overwrite", is_flag=True, help="replace --out if it exists (refused otherwise)")
+
+
 @cli.command(epilog=example('ninjadesc extract --images photos/ --base sift --out sift.h5', 'ninjadesc extract --images photos/ --run runs/sift_l10 --out ninjadesc.h5'), short_help='Detect and describe a folder of images into one .h5.')
 @click.option("--images", required=True, type=click.Path(), help="folder of images")
 @click.option("--base", default=None, help="base descriptor: sift, hardnet, sosnet, tfeat, hynet, hardtfeat")
@@ -149,16 +152,18 @@ PRECISION_OPTION = click.option("--precision", type=click.Choice(PRECISION_CHOIC
 @click.option("--detector", type=click.Choice(["harris", "dog"]), default=None,
               help="keypoint detector (default: the preset's match detector)")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write (.h5)")
+@OVERWRITE_OPTION
 @click.option("--skip-bad-images", is_flag=True, help="skip unreadable images (listed) instead of stopping")
 @PRECISION_OPTION
 @config_options(set_example="keypoints.match_max_keypoints=4000")
-def extract(images, base, run_dir, weights, detector, out, skip_bad_images, precision, cfg: Config) -> None:
+def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_images, precision, cfg: Config) -> None:
     """Detect and describe every image of a folder into one HDF5 feature file (hloc layout)."""
     from ninjadesc.features.descriptors import build_base
     from ninjadesc.features.extract import main
 
     if (base is None) == (run_dir is None):
         raise click.UsageError("give --base NAME (base descriptors) or --run RUN (its NinjaDesc), not both")
+    refuse_existing(out, overwrite)
     if run_dir is None and click.get_current_context().get_parameter_source("precision") != ParameterSource.DEFAULT:
         raise click.UsageError("--precision sets NinjaNet's arithmetic: it needs --run RUN (base descriptors "
                                "are written as the base computes them)")
@@ -181,9 +186,10 @@ def extract(images, base, run_dir, weights, detector, out, skip_bad_images, prec
 @click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
 @click.option("--features", required=True, type=click.Path(dir_okay=False), help="feature file of the run's base")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write")
+@OVERWRITE_OPTION
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="the base's weight file, if moved")
 @PRECISION_OPTION
-def convert(run_dir, features, out, weights, precision) -> None:
+def convert(run_dir, features, out, overwrite, weights, precision) -> None:
     """Convert a feature file of base descriptors into NinjaDesc (keypoints unchanged; streamed in
     chunks, written atomically)."""
     from ninjadesc.evaluation.spec import load_run
@@ -191,6 +197,7 @@ def convert(run_dir, features, out, weights, precision) -> None:
     from ninjadesc.features.featurefile import open_features
     from ninjadesc.models.inference import build_encoder
 
+    refuse_existing(out, overwrite)
     _, base, net = load_run(run_dir, "cpu", weights)
     ff = open_features(features)
     if ff.attrs.get("ninjanet"):
@@ -211,11 +218,13 @@ def convert(run_dir, features, out, weights, precision) -> None:
               help="model format (ONNX: NinjaNet with its BatchNorms folded, fp32)")
 @click.option("--opset", type=int, default=None, help="ONNX opset (default: the project's)")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="model file to write (.onnx)")
-def export(run_dir, fmt, opset, out) -> None:
+@OVERWRITE_OPTION
+def export(run_dir, fmt, opset, out, overwrite) -> None:
     """Export a run's NinjaNet (BatchNorms folded, fp32) for runtimes without PyTorch."""
     from ninjadesc.evaluation.spec import read_run
     from ninjadesc.models.inference import ONNX_OPSET, export_onnx
 
+    refuse_existing(out, overwrite)
     cfg, net, meta = read_run(run_dir)  # NinjaNet alone: the base descriptor (and its weights) is not needed
     base_key = meta.get("base") or cfg.base
     s = export_onnx(net.eval(), out, {"base": base_key, "run": Path(run_dir).name, "ninjadesc_version": __version__,
@@ -263,13 +272,18 @@ def precision(run_dir, sequences, weights, out, cfg: Config) -> None:
               "(pairs.source)")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="run folder")
 @click.option("--resume", is_flag=True, help="continue from the run folder's last checkpoints")
+@click.option("--overwrite", is_flag=True, help="train afresh into a --out that holds a run (refused otherwise)")
 @click.option("--stages-from", type=click.Path(file_okay=False), default=None,
               help="run stage 3 only, starting from the stages 1–2 of this run (or bench stages12) folder")
 @config_options(set_example="joint_stage.epochs=8")
 def train(images_all, split, skip_bad_images, train_images, val_images, base, weights, lam, pairs, out, resume,
-          stages_from, cache, cfg: Config) -> None:
+          overwrite, stages_from, cache, cfg: Config) -> None:
     """Train NinjaNet for a base descriptor: the three stages into a run folder."""
-    from ninjadesc.training.train import main
+    from ninjadesc.training.train import holds_run, main
+
+    if not resume and not overwrite and holds_run(out):
+        raise NinjaError(f"--out {out} holds a training run; pass --resume to continue it, --overwrite to train "
+                         f"afresh over it, or choose another --out")
 
     over = {}
     if base:

@@ -133,6 +133,12 @@ def _finite(o: Any) -> Any:
     return o
 
 
+def refuse_existing(path: str | Path, overwrite: bool, option: str = "--out") -> None:
+    """An output file the user names is replaced only when asked: a typo must not cost a file."""
+    if Path(path).exists() and not overwrite:
+        raise NinjaError(f"{option} {path} exists; pass --overwrite to replace it, or choose another path")
+
+
 def write_json(path: Path, obj: Any) -> None:
     atomic_write_text(Path(path), json.dumps(_finite(obj), indent=2, default=_json_default) + "\n")
 

@@ -50,6 +50,8 @@ def convert_file(src: str | Path, out: str | Path, encoder: Callable[[torch.Tens
     descriptors, seconds, descriptors/s and the peak RSS (MiB)."""
     ff = open_features(src)
     out = Path(out)
+    if out.exists() and out.resolve() == ff.path.resolve():
+        raise NinjaError(f"--out {out} is the feature file being converted; write the NinjaDescs to a new file")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     t0 = time.perf_counter()

@@ -107,7 +107,7 @@ def stages_12_mismatch(folder: Path, cfg: Config) -> str | None:
     photos, so another stage-1–2 setting (an SOS margin, a patch count) or seed is read from the
     ``config.yaml`` they were trained under."""
     folder = Path(folder)
-    started = any((folder / s / "last.safetensors").is_file() for s in ("stage1_utility", "stage2_inversion"))
+    started = any((folder / s / "last.safetensors").is_file() for s in STAGE_FOLDERS[:2])
     if not started or not (folder / "config.yaml").is_file():
         return None
     return config_difference(Config.load(folder / "config.yaml"), cfg, STAGES12_RESUME_SECTIONS)
@@ -164,6 +164,15 @@ def train_stage_3(data: TrainData, ninja: NinjaNet, phi: nn.Module, out: Path, d
         save_weights(Path(out) / "ninjanet.safetensors", {"ninjanet": ninja}, meta)
         save_weights(Path(out) / "inversion.safetensors", {"phi": phi}, meta)
     return r3
+
+
+STAGE_FOLDERS = ("stage1_utility", "stage2_inversion", "stage3_joint")  # inside a run folder
+
+
+def holds_run(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a training run, finished or not (its config or any stage's folder)."""
+    folder = Path(folder)
+    return (folder / "config.yaml").is_file() or any((folder / s).is_dir() for s in STAGE_FOLDERS)
 
 
 def main(cfg: Config, train_images: ImageSet, val_images: ImageSet, out: str | Path, d: DistInfo,
