@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from ninjadesc.cli import cli
 from ninjadesc.features.featurefile import ImageFeatures, read_features, write_features
-from ninjadesc.models.inference import FoldedNinjaNet, build_encoder, fold, resolve_precision
+from ninjadesc.models.inference import FoldedNinjaNet, auto_path, build_encoder, fold, resolve_precision
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.utils import NinjaError
 
@@ -252,7 +252,9 @@ def test_precision_report(run_folder, sequences, tmp_path):
     for p in res["paths"].values():
         assert p["lost_share"] * res["reference_matches"] - p["new_share"] * p["matches"] == pytest.approx(
             res["reference_matches"] - p["matches"], abs=1e-6)  # lost − new = the change in the match count
-    assert res["auto"] == f"folded_{resolve_precision('auto')}"
+    assert res["auto"] == auto_path()
+    if "onnxruntime" in res["paths"]:
+        assert res["paths"]["onnxruntime"]["max_abs_diff"] <= 1e-5
     assert f"--precision auto runs {res['auto']} here" in r.output
 
 
@@ -269,7 +271,7 @@ def test_speed_sections_write_the_results_contract(tmp_path):
     assert ("onnxruntime" in paths) == info["onnxruntime"]
     assert all(r["per_s"] > 0 and r["batch"] in (500, 3000) for r in saved["encode"])
     # the auto row is the path --precision auto runs here, with that path's figures
-    assert info["auto"] == f"folded_{resolve_precision('auto')}"
+    assert info["auto"] == auto_path()
     rows = {(r["batch"], r["path"]): r for r in saved["encode"]}
     assert all(rows[b, "auto"]["per_s"] == rows[b, info["auto"]]["per_s"] for b in (500, 3000))
     # bf16 paths are marked emulated exactly where bf16 products measured slower than fp32 ones
@@ -294,7 +296,7 @@ def test_speed_rows_are_bounded_in_time(tmp_path):
     calls = []
     t = timeit(lambda: calls.append(sum(range(200_000))), repeats=50, budget_s=0.01)
     assert 1 <= t["repeats"] < 50 and len(calls) == t["repeats"] + 1
-    enc = encode_throughput(get_preset("tiny"), [PROBE_ROWS, 200_000], 5, tmp_path, row_s=0.05)
+    enc = encode_throughput(get_preset("tiny"), [PROBE_ROWS, 200_000], 5, row_s=0.05)
     big = [r for r in enc["rows"] if r["batch"] == 200_000 and r["path"] in ("eager_fp32", "folded_fp32", "mm_fp32")]
     assert big and all(r["shortened"] and PROBE_ROWS <= r["rows_timed"] < 200_000 and r["repeats"] < 5 for r in big)
     assert all(r["shortened"] == (r["rows_timed"] < r["batch"]) for r in enc["rows"])
@@ -311,15 +313,16 @@ def bf16_hardware(monkeypatch):
 
     def set_native(native: bool) -> None:
         monkeypatch.setattr(utils, "cpu_supports_bf16", lambda: native)
-        inference._auto_precision.cache_clear()
+        inference._auto_path.cache_clear()
         inference._warn_emulated.cache_clear()
 
     yield set_native
-    inference._auto_precision.cache_clear()
+    inference._auto_path.cache_clear()
     inference._warn_emulated.cache_clear()
 
 
 def test_auto_precision_follows_native_bf16_and_is_chosen_once(bf16_hardware, caplog):
+    from ninjadesc.models.inference import OrtNinjaNet, onnxruntime_available
     from ninjadesc.utils import amp_dtype
 
     net = trained_like(residual=True)
@@ -331,9 +334,19 @@ def test_auto_precision_follows_native_bf16_and_is_chosen_once(bf16_hardware, ca
             assert resolve_precision("auto") == want
             enc = build_encoder(net)  # auto is the default
             assert resolve_precision("auto", torch.device("cpu")) == want
-        assert enc.precision == want and enc.weights[0].dtype == {"bf16": torch.bfloat16, "fp32": torch.float32}[want]
-        chosen = [r for r in caplog.records if "--precision auto" in r.getMessage()]
-        assert len(chosen) == 1 and f"folded {want}" in chosen[0].getMessage()  # logged once per process
+        path = auto_path()
+        assert enc.precision == want and enc.path == path
+        # bf16 only where native; without it folded fp32, or ONNX Runtime where installed and faster
+        assert path == "folded_bf16" if native else path in ("folded_fp32", "onnxruntime")
+        if path == "onnxruntime":
+            assert onnxruntime_available() and isinstance(enc, OrtNinjaNet)
+        else:
+            assert enc.weights[0].dtype == {"bf16": torch.bfloat16, "fp32": torch.float32}[want]
+        chosen = [r.getMessage() for r in caplog.records if "--precision auto" in r.getMessage()]
+        assert len(chosen) == 1  # decided and logged once per process
+        assert ("native bf16 matrix units" in chosen[0]) == native
+        if not native and onnxruntime_available():  # the race's figures are in the log line
+            assert "descriptors/s with ONNX Runtime" in chosen[0]
         assert not [r for r in caplog.records if r.levelname == "WARNING"]
         # the same check decides training's runtime.amp: auto
         assert amp_dtype("auto", torch.device("cpu")) == (torch.bfloat16 if native else None)

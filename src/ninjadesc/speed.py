@@ -78,22 +78,6 @@ def _mm_roofline(shapes: list[tuple[int, int]], dtype: torch.dtype,
     return make
 
 
-def _onnx_session(net: torch.nn.Module, folder: Path):
-    """An ONNX Runtime session on the exported NinjaNet, or None without the onnx extra."""
-    try:
-        import onnxruntime as ort
-    except ImportError:
-        return None
-    from ninjadesc.models.inference import export_onnx
-
-    path = folder / "ninjanet.onnx"
-    export_onnx(net, path)
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = torch.get_num_threads()
-    so.inter_op_num_threads = 1
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-
-
 def _time_row(make: Callable[[int], Callable[[], Any]], n: int, repeats: int, probe_rate: float,
               row_s: float) -> dict[str, Any]:
     """Descriptors/s of ``make(rows)`` for a batch of ``n``: on all ``n`` rows when the probe's
@@ -105,32 +89,32 @@ def _time_row(make: Callable[[int], Callable[[], Any]], n: int, repeats: int, pr
     return {**_rate(t, rows), "rows_timed": rows}
 
 
-def encode_throughput(cfg: Config, batches: list[int], repeats: int, tmp: Path,
-                      row_s: float = ROW_SECONDS) -> dict[str, Any]:
+def encode_throughput(cfg: Config, batches: list[int], repeats: int, row_s: float = ROW_SECONDS) -> dict[str, Any]:
     """NinjaNet encoding (the preset's architecture), descriptors/s, per path and batch; rooflines
     of the folded shapes. Each path's first run, on :data:`PROBE_ROWS` rows after a warm-up, gives
     its rate, from which every row is kept within ``row_s``. Where bf16 products run slower than
     fp32 ones bf16 is emulated, and its paths keep their probe's rate at every batch. The ``auto``
     row repeats the figures of the path that ``--precision auto`` runs here."""
-    from ninjadesc.models.inference import CHUNK_ROWS, FoldedNinjaNet, native_bf16, resolve_precision
+    from ninjadesc.models.inference import (CHUNK_ROWS, FoldedNinjaNet, OrtNinjaNet, auto_path, native_bf16,
+                                            onnxruntime_available)
     from ninjadesc.models.ninjanet import NinjaNet
 
     net = NinjaNet.from_conf(cfg.ninja).eval()
     folded = {p: FoldedNinjaNet.from_ninjanet(net, p) for p in ("fp32", "bf16")}
     shapes = folded["fp32"].shapes()
-    sess = _onnx_session(net, tmp)
+    ort = OrtNinjaNet(folded["fp32"]) if onnxruntime_available() else None
     xs = torch.nn.functional.normalize(torch.randn(max(batches), 128), dim=1)
 
-    def on_rows(f: Callable[[torch.Tensor], Any], numpy: bool = False) -> Callable[[int], Callable[[], Any]]:
+    def on_rows(f: Callable[[torch.Tensor], Any]) -> Callable[[int], Callable[[], Any]]:
         def make(n: int) -> Callable[[], Any]:
-            x = xs[:n].numpy() if numpy else xs[:n]
+            x = xs[:n]
             return lambda: f(x)
         return make
 
     paths: dict[str, Callable[[int], Callable[[], Any]]] = {
         "eager_fp32": on_rows(net), "folded_fp32": on_rows(folded["fp32"]), "folded_bf16": on_rows(folded["bf16"])}
-    if sess is not None:
-        paths["onnxruntime"] = on_rows(lambda x: sess.run(None, {"descriptors": x}), numpy=True)
+    if ort is not None:
+        paths["onnxruntime"] = on_rows(ort)
     paths["mm_fp32"] = _mm_roofline(shapes, torch.float32)
     paths["mm_bf16"] = _mm_roofline(shapes, torch.bfloat16)
     chunked = {f"mm_{p}_chunked": _mm_roofline(shapes, dt, CHUNK_ROWS[p])
@@ -155,10 +139,10 @@ def encode_throughput(cfg: Config, batches: list[int], repeats: int, tmp: Path,
             for v in (x for x in rows if x["batch"] == n):
                 v.update(vs_mm_fp32=v["per_s"] / r["mm_fp32"]["per_s"], vs_mm_bf16=v["per_s"] / r["mm_bf16"]["per_s"],
                          vs_ceiling=v["per_s"] / ceiling)
-    auto = f"folded_{resolve_precision('auto')}"
+    auto = auto_path("cpu", shapes)
     for v in [x for x in rows if x["path"] == auto]:
         rows.append({**v, "path": "auto", "chose": auto})
-    return {"shapes": shapes, "chunk_rows": CHUNK_ROWS, "onnxruntime": sess is not None, "rows": rows,
+    return {"shapes": shapes, "chunk_rows": CHUNK_ROWS, "onnxruntime": ort is not None, "rows": rows,
             "cache_roofline": cache, "auto": auto, "bf16_emulated": emulated, "native_bf16": native_bf16(),
             "row_seconds": row_s, "residual": bool(cfg.ninja.residual)}
 
@@ -338,7 +322,7 @@ def main(cfg: Config, out: Path | None, images: list[Path], bases: dict[str, str
     res: dict[str, Any] = {"preset": cfg.preset, "environment": environment(), "sections": list(what)}
     with tempfile.TemporaryDirectory(prefix="ninjadesc-speed-") as tmp:
         if "encode" in what:
-            enc = encode_throughput(cfg, batches, repeats, Path(tmp), row_s)
+            enc = encode_throughput(cfg, batches, repeats, row_s)
             res["encode"], res["encode_info"] = enc.pop("rows"), enc
         if "match" in what:
             res["match"] = match_throughput(list(match_sizes), repeats, row_s)

@@ -2,7 +2,7 @@
 
 On homography sequences (image 1 matched to each image k, as in MMA), the base descriptors of each
 image are encoded by the eager fp32 NinjaNet (the reference every other figure uses) and by each
-folded path (:mod:`ninjadesc.models.inference`). For each path: the largest deviation of its
+folded path (:mod:`ninjadesc.models.inference`), and ONNX Runtime where installed. For each path: the largest deviation of its
 descriptors from the reference's, the share of the reference's mutual-nearest-neighbour matches
 that it does not reproduce, the share of its matches that are new, and MMA at each threshold in
 native pixels (same protocol as ``utility``). The report also names the path that
@@ -21,7 +21,7 @@ from ninjadesc.config import Config
 from ninjadesc.data.sequences import Sequence
 from ninjadesc.evaluation.mma import mutual_nn, pair_accuracy, to_native
 from ninjadesc.features.extract import describe_whole
-from ninjadesc.models.inference import PRECISIONS, FoldedNinjaNet, resolve_precision
+from ninjadesc.models.inference import PRECISIONS, FoldedNinjaNet, OrtNinjaNet, auto_path, onnxruntime_available
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.utils import progress
 
@@ -35,6 +35,8 @@ def compare_precisions(net: NinjaNet, base, sequences: list[Sequence], cfg: Conf
     thresholds = list(range(1, cfg.eval.mma_thresholds + 1))
     paths = {"eager_fp32": net.eval()}
     paths.update({f"folded_{p}": FoldedNinjaNet.from_ninjanet(net, p) for p in PRECISIONS})
+    if onnxruntime_available():
+        paths["onnxruntime"] = OrtNinjaNet(paths["folded_fp32"])
     acc: dict[str, list[list[float]]] = {k: [] for k in paths}
     n_match = {k: 0 for k in paths}
     max_diff = {k: 0.0 for k in paths}  # max |descriptor − reference| over every keypoint
@@ -65,7 +67,7 @@ def compare_precisions(net: NinjaNet, base, sequences: list[Sequence], cfg: Conf
                 acc[p].append(pair_accuracy(xy1, xy2, m, seq.H[k], thresholds))
     ref_n = n_match["eager_fp32"]
     out: dict[str, Any] = {"n_pairs": n_pairs, "reference": "eager_fp32", "reference_matches": ref_n,
-                           "auto": f"folded_{resolve_precision('auto')}", "paths": {}}
+                           "auto": auto_path("cpu", paths["folded_fp32"].shapes()), "paths": {}}
     for p in paths:
         mma = np.mean(acc[p], axis=0) if acc[p] else np.zeros(len(thresholds))
         out["paths"][p] = {"max_abs_diff": max_diff[p], "matches": n_match[p], "lost_share": lost[p] / max(ref_n, 1),

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -51,7 +52,7 @@ class Descriptor:
     ninjanet: NinjaNet | None = None
     features: FeatureFile | None = None
     run: Path | None = None
-    encoder: torch.nn.Module | None = None  # the folded NinjaNet ``--precision`` chose (None: eager fp32)
+    encoder: Any = None  # the encoder ``--precision`` chose (models.inference.build_encoder; None: eager fp32)
 
     @property
     def label(self) -> str:
@@ -68,7 +69,7 @@ class Descriptor:
         if self.kind == "kponly":
             return constant_descriptor(base_desc.shape[-1]).expand_as(base_desc).clone()
         if self.encoder is not None:
-            return self.encoder(base_desc.to(next(self.encoder.parameters()).device)).to(base_desc.device)
+            return self.encoder(base_desc.to(self.encoder.device)).to(base_desc.device)
         if self.ninjanet is not None:
             return self.ninjanet.encode(base_desc)
         return base_desc

@@ -12,11 +12,15 @@ two BatchNorms become five Linears with the same multiply count (262,144 per des
 in the matrix product, the residual sum and the normalisation in fp32) over row chunks small
 enough that the activations stay in cache between layers.
 
-``--precision auto`` (:func:`resolve_precision`, the commands' default) is bf16 where the hardware
+:func:`onnx_model` writes the same fp32 chain as an ONNX graph (``ninjadesc export``), which
+:class:`OrtNinjaNet` runs under ONNX Runtime.
+
+``--precision auto`` (:func:`auto_path`, the commands' default) is folded bf16 where the hardware
 multiplies bf16 natively (:func:`native_bf16`: a GPU with bf16, a CPU with AVX512-BF16 or AMX —
-the same check as ``runtime.amp: auto``) and fp32 elsewhere, where bf16 is emulated and several
-times slower; an explicit ``bf16`` there still runs, with one warning that names the measured
-slowdown. :func:`build_encoder` is the one place the commands build their encoder.
+the same check as ``runtime.amp: auto``); elsewhere bf16 is emulated and several times slower, and
+auto runs fp32: folded, or ONNX Runtime where it is installed and measured faster. An explicit
+``bf16`` there still runs, with one warning that names the measured slowdown. :func:`build_encoder`
+is the one place the commands build their encoder (docs/speed.md has the figures).
 """
 
 from __future__ import annotations
@@ -40,8 +44,9 @@ PRECISIONS = ("fp32", "bf16")
 PRECISION_CHOICES = ("auto", *PRECISIONS)  # what the commands' --precision takes
 DEFAULT_PRECISION = "auto"
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}
-# Rows per chunk, per precision: 8192 × 256 bf16 activations are 4 MiB, two cores' L2 caches.
-# Chosen by timing on two cores (docs/speed.md): bf16 fastest at 8k; fp32 TBD
+# Rows per chunk, per precision, chosen by timing on two cores (docs/speed.md): bf16 fastest at 8k
+# (8192 × 256 bf16 activations are 4 MiB, the two cores' L2); fp32 best at 8k–16k, and much slower
+# below 4k on a busy machine (each chunk is five more parallel regions for the threads to meet at)
 CHUNK_ROWS = {"fp32": 8192, "bf16": 8192}
 ONNX_OPSET = 18
 
@@ -129,14 +134,22 @@ class FoldedNinjaNet(nn.Module):
     def from_ninjanet(cls, net: nn.Module, precision: str = "fp32", chunk_rows: int | None = None) -> FoldedNinjaNet:
         return cls(fold(net), bool(getattr(net, "residual", False)), precision, chunk_rows).eval()
 
+    @property
+    def path(self) -> str:
+        return f"folded_{self.precision}"
+
+    @property
+    def device(self) -> torch.device:
+        return self.weights[0].device
+
     def shapes(self) -> list[tuple[int, int]]:
         """``(in, out)`` of each matrix product, for the roofline."""
         return [(w.shape[1], w.shape[0]) for w in self.weights]
 
     def block(self, x: torch.Tensor, fused: bool | None = None) -> torch.Tensor:
         """One chunk. ``fused`` (default: where available) runs each layer as one oneDNN call with
-        the bias and ReLU inside it; otherwise ``addmm`` then an in-place ReLU, plain operators with
-        no control flow on the data (the graph that ONNX export traces)."""
+        the bias and ReLU inside it; otherwise ``addmm`` then an in-place ReLU (the operators of
+        :func:`onnx_model`'s graph)."""
         h = x.to(self.weights[0].dtype)
         fused = _fused_available(h) if fused is None else fused
         for w, b, r in zip(self.weights, self.biases, self.relus):
@@ -185,7 +198,91 @@ def _fused_builds(dtype: torch.dtype) -> bool:
     return True
 
 
+# --------------------------------------------------------------------------- ONNX
+def onnx_model(folded: FoldedNinjaNet, opset: int = ONNX_OPSET, metadata: dict[str, str] | None = None):
+    """The folded fp32 network as an ONNX model, written node by node (Gemm with the bias, Relu, the
+    residual Add, then y / max(‖y‖, 1e-12) as ``F.normalize``): input ``descriptors`` ``(n, dim)``
+    float32, output ``ninjadesc`` ``(n, dim)`` float32, ``n`` dynamic; ``metadata`` in the
+    model's metadata properties."""
+    import numpy as np
+    from onnx import TensorProto, helper, numpy_helper
+
+    inits, nodes = [], []
+    h = "descriptors"
+    for i, (w, b, r) in enumerate(zip(folded.weights, folded.biases, folded.relus)):
+        inits += [numpy_helper.from_array(w.detach().float().numpy(), f"W{i}"),  # (out, in): transB
+                  numpy_helper.from_array(b.detach().float().numpy(), f"b{i}")]
+        nodes.append(helper.make_node("Gemm", [h, f"W{i}", f"b{i}"], [f"g{i}"], transB=1))
+        h = f"g{i}"
+        if r:
+            nodes.append(helper.make_node("Relu", [h], [f"r{i}"]))
+            h = f"r{i}"
+    if folded.residual:
+        nodes.append(helper.make_node("Add", [h, "descriptors"], ["y"]))
+        h = "y"
+    inits += [numpy_helper.from_array(np.array([1], np.int64), "axis"),
+              numpy_helper.from_array(np.array(1e-12, np.float32), "eps")]
+    nodes += [helper.make_node("ReduceL2", [h, "axis"], ["norm"], keepdims=1),
+              helper.make_node("Max", ["norm", "eps"], ["denom"]),
+              helper.make_node("Div", [h, "denom"], ["ninjadesc"])]
+    io = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["n", folded.dim]) for n in ("descriptors", "ninjadesc")]
+    model = helper.make_model(helper.make_graph(nodes, "ninjanet", io[:1], io[1:], inits),
+                              opset_imports=[helper.make_opsetid("", opset)], producer_name="ninjadesc")
+    for k, v in {"producer": "ninjadesc", **(metadata or {})}.items():
+        p = model.metadata_props.add()
+        p.key, p.value = k, str(v)
+    return model
+
+
+def onnxruntime_available() -> bool:
+    try:
+        import onnx  # noqa: F401
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class OrtNinjaNet:
+    """ONNX Runtime (CPU) on :func:`onnx_model` of a folded fp32 NinjaNet, built in memory:
+    ``encoder(x (N, dim) unit base descriptors) -> (N, dim)`` float32 CPU tensor, equal to
+    ``FoldedNinjaNet`` fp32 to float rounding. ``threads``: ONNX Runtime's own pool (default:
+    torch's thread count)."""
+
+    precision, path, device = "fp32", "onnxruntime", torch.device("cpu")
+
+    def __init__(self, folded: FoldedNinjaNet, threads: int | None = None):
+        import onnxruntime as ort
+
+        if folded.precision != "fp32":
+            raise NinjaError("ONNX Runtime runs the fp32 graph: build it from a folded fp32 NinjaNet")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads or torch.get_num_threads()
+        so.inter_op_num_threads = 1
+        self.dim, self._shapes = folded.dim, folded.shapes()
+        self.session = ort.InferenceSession(onnx_model(folded).SerializeToString(), so,
+                                            providers=["CPUExecutionProvider"])
+
+    def shapes(self) -> list[tuple[int, int]]:
+        return self._shapes
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim != 2 or x.shape[-1] != self.dim:
+            raise NinjaError(f"NinjaNet expects (N, {self.dim}) descriptors, got {tuple(x.shape)}")
+        if x.shape[0] == 0:
+            return torch.zeros(0, self.dim)
+        xn = x.detach().to("cpu", torch.float32).contiguous().numpy()
+        return torch.from_numpy(self.session.run(None, {"descriptors": xn})[0])
+
+
 # --------------------------------------------------------------------------- choosing the path
+ARITHMETIC = {"folded_bf16": "bf16", "folded_fp32": "fp32", "onnxruntime": "fp32"}  # auto's paths
+# ONNX Runtime must beat folded fp32 by this factor in auto's race to be chosen, so that a near
+# tie does not flip the choice (and the last bits of the descriptors) from one run to the next
+ORT_MARGIN = 1.1
+RACE_ROWS = 16384
+
+
 def native_bf16(device: torch.device | str = "cpu") -> bool:
     """Whether ``device`` multiplies bf16 natively: a CUDA GPU that supports bf16, or a CPU with
     AVX512-BF16 or AMX (:func:`ninjadesc.utils.cpu_supports_bf16`, the check ``runtime.amp: auto``
@@ -196,73 +293,106 @@ def native_bf16(device: torch.device | str = "cpu") -> bool:
     return utils.cpu_supports_bf16()
 
 
+def _random_layers(shapes: tuple[tuple[int, int], ...]) -> list[Layer]:
+    """A folded network of the given ``(in, out)`` shapes, for timing (speed does not depend on values)."""
+    g = torch.Generator().manual_seed(0)
+    return [(torch.randn(o, i, generator=g, dtype=torch.float64) / i ** 0.5, torch.zeros(o, dtype=torch.float64),
+             k < len(shapes) - 1) for k, (i, o) in enumerate(shapes)]
+
+
+def _rates(encoders: dict[str, Any], rows: int, device: str, rounds: int = 2) -> dict[str, float]:
+    """Descriptors/s of each encoder on ``rows`` unit rows: one warm-up each, then the best of
+    ``rounds`` interleaved runs (the best: other processes only ever slow a run down)."""
+    x = F.normalize(torch.randn(rows, next(iter(encoders.values())).dim, generator=torch.Generator().manual_seed(1)),
+                    dim=1).to(device)
+    best = {k: 0.0 for k in encoders}
+    with torch.no_grad():
+        for e in encoders.values():
+            e(x)
+        for _ in range(rounds):
+            for k, e in encoders.items():
+                t = time.perf_counter()
+                e(x)
+                best[k] = max(best[k], rows / (time.perf_counter() - t))
+    return best
+
+
+DEFAULT_SHAPES = ((128, 256), (256, 256), (256, 256), (256, 256), (256, 128))  # NinjaNet() folded
+
+
 @functools.cache
-def _auto_precision(device: str) -> str:
-    """``auto`` on ``device``, decided and logged once per process."""
+def _auto_path(device: str, shapes: tuple[tuple[int, int], ...] = DEFAULT_SHAPES) -> str:
+    """``auto`` on ``device``, decided and logged once per process: folded bf16 where bf16 is
+    native; else, on a CPU with ONNX Runtime installed, the faster of it and folded fp32 in a
+    race on :data:`RACE_ROWS` rows of this network's shapes (ONNX Runtime only when at least
+    :data:`ORT_MARGIN` times as fast); else folded fp32."""
     if native_bf16(device):
-        p, why = "bf16", "native bf16 matrix units"
-    else:
-        p, why = "fp32", "no native bf16 here (no AVX512-BF16/AMX), so bf16 would be emulated"
-    log.info("--precision auto: folded %s NinjaNet on %s (%s)", p, device, why)
-    return p
+        log.info("--precision auto: folded bf16 NinjaNet on %s (native bf16 matrix units)", device)
+        return "folded_bf16"
+    why = "no native bf16 here (no AVX512-BF16/AMX), so bf16 would be emulated"
+    if torch.device(device).type != "cpu" or not onnxruntime_available():
+        log.info("--precision auto: folded fp32 NinjaNet on %s (%s)", device, why)
+        return "folded_fp32"
+    folded = FoldedNinjaNet(_random_layers(shapes), False, "fp32")
+    r = _rates({"folded_fp32": folded, "onnxruntime": OrtNinjaNet(folded)}, RACE_ROWS, device)
+    path = "onnxruntime" if r["onnxruntime"] > ORT_MARGIN * r["folded_fp32"] else "folded_fp32"
+    log.info("--precision auto: %s on %s (%s; measured %.3g descriptors/s with ONNX Runtime, %.3g folded fp32)",
+             "ONNX Runtime fp32" if path == "onnxruntime" else "folded fp32 NinjaNet", device, why,
+             r["onnxruntime"], r["folded_fp32"])
+    return path
+
+
+def auto_path(device: torch.device | str = "cpu", shapes: list[tuple[int, int]] | None = None) -> str:
+    """The encoder ``--precision auto`` runs on ``device`` (a key of :data:`ARITHMETIC`)."""
+    return _auto_path(str(torch.device(device)), tuple(map(tuple, shapes or DEFAULT_SHAPES)))
 
 
 def resolve_precision(precision: str, device: torch.device | str = "cpu") -> str:
-    """The folded path (``fp32`` | ``bf16``) that ``--precision`` names on ``device``: ``auto`` is
-    bf16 where :func:`native_bf16` holds, else fp32."""
+    """The arithmetic (``fp32`` | ``bf16``) that ``--precision`` names on ``device``: ``auto`` is
+    bf16 where :func:`native_bf16` holds, else fp32 (folded, or under ONNX Runtime: :func:`auto_path`)."""
     if precision not in PRECISION_CHOICES:
         raise NinjaError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISION_CHOICES)}")
-    return _auto_precision(str(torch.device(device))) if precision == "auto" else precision
+    return ARITHMETIC[auto_path(device)] if precision == "auto" else precision
 
 
 @functools.cache
 def _warn_emulated(shapes: tuple[tuple[int, int], ...], device: str) -> None:
     """One warning per process for an explicit bf16 on hardware that emulates it, with the slowdown
-    measured on this network's shapes (2,048 descriptors per path, after one warm-up each)."""
-    torch.manual_seed(0)
-    layers = [(torch.randn(o, i, dtype=torch.float64) / i ** 0.5, torch.zeros(o, dtype=torch.float64), True)
-              for i, o in shapes]
-    x = F.normalize(torch.randn(2048, shapes[0][0]), dim=1).to(device)
-    rate = {}
-    for p in PRECISIONS:
-        enc = FoldedNinjaNet(layers, False, p).to(device)
-        enc(x[:64])
-        t = time.perf_counter()
-        enc(x)
-        rate[p] = len(x) / (time.perf_counter() - t)
+    measured on this network's shapes (2,048 descriptors per path)."""
+    layers = _random_layers(shapes)
+    r = _rates({p: FoldedNinjaNet(layers, False, p).to(device) for p in PRECISIONS}, 2048, device, rounds=1)
     log.warning("--precision bf16: %s has no native bf16 (no AVX512-BF16/AMX), so bf16 is emulated and %.1f× "
                 "slower than fp32 here (measured on 2,048 descriptors); --precision auto picks the fast path",
-                "this CPU" if device == "cpu" else device, rate["fp32"] / rate["bf16"])
+                "this CPU" if device == "cpu" else device, r["fp32"] / r["bf16"])
 
 
 def build_encoder(net: nn.Module, precision: str = DEFAULT_PRECISION, device: torch.device | str = "cpu",
-                  chunk_rows: int | None = None) -> FoldedNinjaNet:
-    """The folded NinjaNet that ``--precision`` names, on ``device`` (``auto``: see
-    :func:`resolve_precision`); ``encoder.precision`` is the path it runs. An explicit ``bf16``
+                  chunk_rows: int | None = None) -> FoldedNinjaNet | OrtNinjaNet:
+    """The encoder that ``--precision`` names, on ``device``: a folded NinjaNet in that precision,
+    or for ``auto`` the path :func:`auto_path` chose (possibly ONNX Runtime on the fp32 graph).
+    ``encoder.precision`` is its arithmetic and ``encoder.path`` the path. An explicit ``bf16``
     where it is emulated warns once and still runs."""
-    p = resolve_precision(precision, device)
-    enc = FoldedNinjaNet.from_ninjanet(net, p, chunk_rows).to(device)
-    if p == "bf16" and precision == "bf16" and not native_bf16(device):
-        _warn_emulated(tuple(enc.shapes()), str(torch.device(device)))
+    dev = str(torch.device(device))
+    folded = FoldedNinjaNet.from_ninjanet(net, "fp32", chunk_rows)
+    p = precision
+    if precision == "auto":
+        path = auto_path(dev, folded.shapes())
+        if path == "onnxruntime":
+            return OrtNinjaNet(folded)
+        p = ARITHMETIC[path]
+    elif precision not in PRECISIONS:
+        raise NinjaError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISION_CHOICES)}")
+    enc = (folded if p == "fp32" else FoldedNinjaNet.from_ninjanet(net, p, chunk_rows)).to(dev)
+    if p == "bf16" and precision == "bf16" and not native_bf16(dev):
+        _warn_emulated(tuple(enc.shapes()), dev)
     return enc
-
-
-class _OnnxGraph(nn.Module):
-    """The unchunked fp32 graph (chunking is the runtime's business)."""
-
-    def __init__(self, folded: FoldedNinjaNet):
-        super().__init__()
-        self.folded = folded
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.folded.block(x, fused=False)
 
 
 def export_onnx(net: nn.Module, out: str | Path, metadata: dict[str, str] | None = None,
                 opset: int = ONNX_OPSET) -> dict[str, Any]:
-    """Write the folded fp32 NinjaNet as an ONNX model with a dynamic batch axis: input
-    ``descriptors`` ``(N, dim)`` float32, output ``ninjadesc`` ``(N, dim)`` float32. ``metadata``
-    goes into the model's metadata properties. Written atomically. Returns a summary."""
+    """Write the folded fp32 NinjaNet as an ONNX model (:func:`onnx_model`) with a dynamic batch
+    axis: input ``descriptors`` ``(N, dim)`` float32, output ``ninjadesc`` ``(N, dim)`` float32.
+    ``metadata`` goes into the model's metadata properties. Written atomically. Returns a summary."""
     try:
         import onnx
     except ImportError as e:
@@ -270,33 +400,9 @@ def export_onnx(net: nn.Module, out: str | Path, metadata: dict[str, str] | None
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     folded = FoldedNinjaNet.from_ninjanet(net, "fp32")
-    graph = _OnnxGraph(folded).eval()
-    example = F.normalize(torch.randn(8, folded.dim), dim=-1)
-    tmp = out.with_name(f".{out.name}.tmp")
-    # the exporter's graph passes log a line per node at INFO: keep them out of the user's log
-    quiet = {n: logging.getLogger(n) for n in ("onnxscript", "onnx_ir")}
-    levels = {n: lg.level for n, lg in quiet.items()}
-    try:
-        for lg in quiet.values():
-            lg.setLevel(logging.WARNING)
-        with torch.no_grad():
-            torch.onnx.export(graph, (example,), str(tmp), dynamo=True, opset_version=opset,
-                              input_names=["descriptors"], output_names=["ninjadesc"],
-                              dynamic_shapes=({0: torch.export.Dim("n")},), verbose=False)
-        model = onnx.load(str(tmp))
-        meta = {"producer": "ninjadesc", **(metadata or {})}
-        for k, v in meta.items():
-            p = model.metadata_props.add()
-            p.key, p.value = k, str(v)
-        onnx.checker.check_model(model)
-        onnx.save(model, str(tmp))
-        tmp.replace(out)
-    finally:
-        for n, lg in quiet.items():
-            lg.setLevel(levels[n])
-        for f in (tmp, tmp.with_name(tmp.name + ".data")):
-            if f.exists():
-                f.unlink()
+    model = onnx_model(folded, opset, metadata)
+    onnx.checker.check_model(model, full_check=True)
+    utils.atomic_write_bytes(out, model.SerializeToString())
     opsets = {o.domain or "ai.onnx": o.version for o in model.opset_import}
     return {"path": str(out), "opset": opsets.get("ai.onnx", opset), "opsets": opsets, "dim": folded.dim,
-            "layers": folded.shapes(), "metadata": meta}
+            "layers": folded.shapes(), "metadata": {"producer": "ninjadesc", **(metadata or {})}}
