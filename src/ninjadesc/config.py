@@ -211,14 +211,30 @@ class EvalConf:
 class SfmConf:
     """``ninjadesc sfm`` / ``localize``: whole-image features, matching and COLMAP settings."""
 
-    max_side: int = 1024  # working resolution: longer side (keypoints are stored in original pixels)
+    max_side: int = 1024  # working resolution: longer side, 0 = native (keypoints are stored in original pixels)
     max_keypoints: int = 2048  # DoG keypoints per image
-    ratio: float = 0.0  # Lowe's ratio test on descriptor distances (0: mutual nearest neighbours only)
+    # matching (every descriptor, and localize's 2D–3D): mutual nearest neighbours, with COLMAP's
+    # tests on the angle arccos(d1·d2) between unit descriptors (0 turns a test off)
+    ratio: float = 0.0  # Lowe's ratio test: best angle < ratio × second-best, each way
+    max_distance: float = 0.0  # best angle (radians) at most this
+    shared_camera: bool = False  # images of one size share one camera (COLMAP's camera_mode SINGLE)
     min_matches: int = 15  # image pairs with fewer matches are not written to the database
     align_max_error_m: float = 0.5  # RANSAC inlier threshold of the similarity to the ground-truth centres
     pose_max_error_px: float = 12.0  # absolute-pose RANSAC threshold (pixels of the original image)
-    query_every: int = 4  # localize: every K-th image (sorted by name) is a query
+    query_every: int = 2  # localize: every K-th image (sorted by name) is a query (≥ 5 per Strecha scene)
     threads: int = 1  # COLMAP's threads: 1 is deterministic; more (0: all cores) is faster but varies run to run
+
+
+@dataclass
+class SubspaceConf:
+    """The ``subspace:NAME`` baseline (Dusmanu et al., CVPR 2021; :mod:`ninjadesc.features.subspace`):
+    each descriptor lifted to an affine subspace, matched subspace to subspace."""
+
+    kind: str = "sub-hybrid"  # random | adversarial | hybrid | sub-adversarial | sub-hybrid
+    dim: int = 2  # the subspace's dimension (the NinjaDesc paper's comparison: sub-hybrid, 2)
+    sub_databases: int = 16  # K clusters of the decoy database (the sub-* kinds)
+    database: str | None = None  # folder of photos whose descriptors are the decoys (never the photos under test)
+    database_per_image: int = 256  # descriptors sampled from each database photo
 
 
 @dataclass
@@ -246,6 +262,7 @@ class Config:
     attack: AttackConf = field(default_factory=AttackConf)
     eval: EvalConf = field(default_factory=EvalConf)
     sfm: SfmConf = field(default_factory=SfmConf)
+    subspace: SubspaceConf = field(default_factory=SubspaceConf)
     runtime: RuntimeConf = field(default_factory=RuntimeConf)
 
     # ------------------------------------------------------------------ helpers

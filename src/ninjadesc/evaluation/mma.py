@@ -55,6 +55,16 @@ def mutual_nn(d1: torch.Tensor, d2: torch.Tensor, ratio: float = 0.0) -> torch.T
     return torch.stack([i[keep], nn12[keep]], dim=1)
 
 
+def match(d1: torch.Tensor, d2: torch.Tensor) -> torch.Tensor:
+    """Mutual nearest neighbours of one image pair's descriptors: unit vectors ``(N, D)`` by
+    similarity, lifted subspaces ``(N, m + 1, D)`` by the distance between subspaces."""
+    if d1.ndim == 3:
+        from ninjadesc.features.subspace import mutual_nn_distances, subspace_distances
+
+        return mutual_nn_distances(subspace_distances(d1, d2))
+    return mutual_nn(d1, d2)
+
+
 def warp_points(xy: torch.Tensor, H: torch.Tensor) -> torch.Tensor:
     """Apply a 3×3 homography to ``(N, 2)`` points (float64 result)."""
     h = torch.cat([xy.double(), torch.ones(xy.shape[0], 1, dtype=torch.float64)], dim=1) @ H.double().t()
@@ -123,14 +133,15 @@ def evaluate_mma(descriptor: Descriptor, sequences: list[Sequence], cfg: Config,
         kp, desc, s = features_for_image(descriptor, name, img, cfg, detector)
         n_kp.append(len(kp))
         scales.append(min(s))
-        descs.append(desc.detach().float().cpu())
+        if desc.ndim == 2:  # hubness is a property of vectors (lifted subspaces have none)
+            descs.append(desc.detach().float().cpu())
         return to_native(kp.xy, s), desc
 
     for seq in progress(sequences, desc=f"MMA {descriptor.label}", unit="seq"):
         xy1, d1 = native(f"{seq.name}/{seq.images[0].name}", seq.load(0))
         for k in range(1, len(seq.images)):
             xy2, d2 = native(f"{seq.name}/{seq.images[k].name}", seq.load(k))
-            m = mutual_nn(d1, d2)
+            m = match(d1, d2)
             acc = pair_accuracy(xy1, xy2, m, seq.H[k], thresholds)
             rows.append({"sequence": seq.name, "category": seq.category, "k": k + 1, "matches": int(m.shape[0]),
                          "accuracy": acc, **match_breakdown(xy1, xy2, m, seq.H[k])})

@@ -8,7 +8,10 @@ SPEC forms:
 - ``file:PATH.h5``   bring-your-own descriptors from a feature file (keypoints included);
 - ``kponly:NAME``    keypoint-only: NAME's keypoints, every descriptor replaced by one constant
   unit vector, so an attacker sees positions only;
-- ``mean-image``     no descriptors at all: the attack predicts the mean training image.
+- ``mean-image``     no descriptors at all: the attack predicts the mean training image;
+- ``subspace:NAME``  the affine-subspace baseline: NAME's descriptors, each lifted to a subspace
+  (``subspace.*`` settings; decoys from the photos of ``subspace.database``), matched subspace to
+  subspace (:mod:`ninjadesc.features.subspace`).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from ninjadesc.features.keypoints import Keypoints
 from ninjadesc.features.samples import SampleSet, prepare_samples
 from ninjadesc.features.sparse import map_pixels
 from ninjadesc.models.ninjanet import NinjaNet
-from ninjadesc.utils import NinjaError
+from ninjadesc.utils import NinjaError, stable_int
 
 log = logging.getLogger("ninjadesc")
 
@@ -53,6 +56,7 @@ class Descriptor:
     features: FeatureFile | None = None
     run: Path | None = None
     encoder: Any = None  # the encoder ``--precision`` chose (models.inference.build_encoder; None: eager fp32)
+    database: list[torch.Tensor] | None = None  # subspace: the decoy sub-databases, built on first use
 
     @property
     def label(self) -> str:
@@ -62,8 +66,9 @@ class Descriptor:
 
     @property
     def has_patches(self) -> bool:
-        """Can it describe arbitrary patches (needed by the patch tasks and FPR95)?"""
-        return self.base is not None
+        """Can it describe arbitrary patches (needed by the patch tasks and FPR95)? A lifted
+        subspace is not a vector, so it cannot."""
+        return self.base is not None and self.kind != "subspace"
 
     def encode(self, base_desc: torch.Tensor) -> torch.Tensor:
         if self.kind == "kponly":
@@ -89,6 +94,9 @@ class Descriptor:
             return samples_from_features(self.features, images, cfg)  # type: ignore[arg-type]
         if self.base is None:
             raise NinjaError(f"{self.spec} has no descriptors to build samples from")
+        if self.kind == "subspace":  # its base descriptors would be attacked instead, silently
+            raise NinjaError(f"{self.spec}: attacks on lifted subspaces (recovering a descriptor per subspace "
+                             f"first) are not implemented yet; attack raw:{self.base.name} for the leak it hides")
         s = prepare_samples(images, self.base, cfg, flips, cache_dir, skip_bad, desc)
         enc = self.encode(s.desc.view(-1, s.desc.shape[-1])).view_as(s.desc)
         s.desc = enc * s.valid[..., None]
@@ -171,6 +179,8 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
     kind, _, rest = spec.partition(":")
     if kind == "raw" and rest:
         return Descriptor(spec, "raw", base=build_base(rest, weights, device))
+    if kind == "subspace" and rest:
+        return Descriptor(spec, "subspace", base=build_base(rest, weights, device))
     if kind == "kponly" and rest:
         return Descriptor(spec, "kponly", base=build_base(rest, weights, device))
     if kind == "file" and rest:
@@ -185,8 +195,8 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
 
             enc = build_encoder(net, precision, device)
         return Descriptor(spec, "run", base=base, ninjanet=net, run=path, encoder=enc)
-    raise NinjaError(f"cannot understand descriptor {spec!r}: use raw:NAME, kponly:NAME, file:PATH.h5, "
-                     f"mean-image or a training run folder")
+    raise NinjaError(f"cannot understand descriptor {spec!r}: use raw:NAME, kponly:NAME, subspace:NAME, "
+                     f"file:PATH.h5, mean-image or a training run folder")
 
 
 def features_for_image(d: Descriptor, name: str, img: torch.Tensor, cfg: Config,
@@ -214,4 +224,11 @@ def features_for_image(d: Descriptor, name: str, img: torch.Tensor, cfg: Config,
     if d.base is None:
         raise NinjaError(f"{d.spec} has no descriptors to match with")
     kps, base_desc, scale = describe_whole(img, d.base, cfg, detector)
+    if d.kind == "subspace":  # each descriptor lifted, seeded by the image: (N, dim + 1, D)
+        from ninjadesc.features.subspace import build_database, lift
+
+        if d.database is None:
+            d.database = build_database(cfg, d.base)
+        sc = cfg.subspace
+        return kps, lift(base_desc, sc.kind, sc.dim, d.database, stable_int(cfg.runtime.seed, "lift", name)), scale
     return kps, d.encode(base_desc) if len(kps) else base_desc, scale
