@@ -1,6 +1,6 @@
 """ninjadesc: content-concealing local descriptors (NinjaDesc, Ng et al., CVPR 2022).
 
-Data flows one way (see the README):
+Data flows one way (see docs/cli.md, package layout):
 images → keypoints → patches → base descriptor → NinjaNet → NinjaDesc → sparse map → inversion.
 """
 

@@ -54,7 +54,7 @@ class KeypointConf:
 
 @dataclass
 class NinjaConf:
-    """NinjaNet (DESIGN §3): 264,064 parameters at these defaults."""
+    """NinjaNet (docs/protocols.md): 264,064 parameters at these defaults."""
 
     dim: int = 128
     hidden: int = 256
@@ -195,7 +195,7 @@ class AttackConf:
 
 @dataclass
 class EvalConf:
-    """Utility protocols (DESIGN §3)."""
+    """Utility protocols (docs/protocols.md)."""
 
     mma_thresholds: int = 10  # MMA at 1..N pixels
     hp_patches_per_seq: int = 500  # reference keypoints per sequence in the patch generator
@@ -319,7 +319,7 @@ def config_difference(have: Config, want: Config, sections: tuple[str, ...]) -> 
 
 
 # --------------------------------------------------------------------------- presets
-# Each preset is a set of overrides on top of the paper defaults (DESIGN §4).
+# Each preset is a set of overrides on top of the paper defaults (the README, Presets).
 _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu": {
@@ -332,7 +332,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "keypoints.nms_radius": 2,
         "keypoints.match_max_keypoints": 1000,
         "inversion.widths": [16, 32, 64, 128, 128],
-        # MAE only: a perceptual backbone doubles the step time on two cores (see the README)
+        # MAE only: a perceptual backbone doubles the step time on two cores
         "recon.perceptual": "none",
         "pairs.n_train": 60_000,
         "pairs.n_val": 5_000,

@@ -7,7 +7,7 @@ workers are fresh processes (``spawn``) with ``threads`` intra-op threads each a
 task returns only whether it did any work.
 
 Why processes and not more threads: on a 2-core CPU two one-thread jobs train the small UNets
-faster together than one two-thread job does (README, Speed), and every cell of a sweep is
+faster together than one two-thread job does (docs/results.md, training speed), and every cell of a sweep is
 deterministic on its own, so running them side by side changes no number beyond the rounding of
 the thread count each ran with (recorded in its ``config.yaml`` as ``runtime.threads``).
 """

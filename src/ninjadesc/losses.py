@@ -1,4 +1,4 @@
-"""The two losses of NinjaDesc (DESIGN §3).
+"""The two losses of NinjaDesc (docs/protocols.md).
 
 Utility: the SOSNet loss — first-order triplet loss with hardest-in-batch negatives over four
 distance matrices, plus the second-order similarity regulariser on a kNN mask. Means, not sums,

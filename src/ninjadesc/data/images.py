@@ -126,7 +126,7 @@ def center_crop(img: torch.Tensor, side: int) -> torch.Tensor:
 
 
 def resize_crop(img: torch.Tensor, side: int) -> torch.Tensor:
-    """DESIGN §3: resize so the short side is ``side``, then centre-crop ``side``×``side``."""
+    """The paper's crop (docs/protocols.md): resize so the short side is ``side``, then centre-crop ``side``×``side``."""
     return center_crop(resize_short_side(img, side), side)
 
 

@@ -2,7 +2,7 @@
 
 An attack trains an inversion network Φ on (sparse descriptor map → image) pairs of the attacker's
 training photos, keeps the checkpoint with the best validation SSIM, and scores held-out test
-photos with the DESIGN §3 image metrics. It never reuses the adversary co-trained by
+photos with the image metrics of docs/protocols.md. It never reuses the adversary co-trained by
 ``ninjadesc train``. The same routine (:func:`ninjadesc.inverter.train_inversion`) initialises Φ in
 training stage 2.
 

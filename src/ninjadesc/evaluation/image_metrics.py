@@ -1,4 +1,4 @@
-"""Image reconstruction metrics (DESIGN §3), per image on [0, 1] RGB, then averaged.
+"""Image reconstruction metrics (docs/protocols.md), per image on [0, 1] RGB, then averaged.
 
 MAE = mean |Î − I|; SSIM = ``skimage.metrics.structural_similarity(…, channel_axis=-1,
 data_range=1.0)`` (7×7 window); PSNR = ``skimage.metrics.peak_signal_noise_ratio(…,

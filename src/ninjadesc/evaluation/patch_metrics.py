@@ -1,4 +1,4 @@
-"""Patch-level utility metrics (DESIGN §3): FPR95 and average precision.
+"""Patch-level utility metrics (docs/protocols.md): FPR95 and average precision.
 
 FPR95: with the labelled pairs' descriptor distances, the threshold is the smallest distance that
 keeps at least 95 % of the positives (the sorted positive distances at index ceil(0.95·n⁺) − 1,

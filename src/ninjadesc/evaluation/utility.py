@@ -1,4 +1,4 @@
-"""``ninjadesc utility``: how well a descriptor still matches (DESIGN §3 protocols).
+"""``ninjadesc utility``: how well a descriptor still matches (docs/protocols.md).
 
 For each descriptor under test: homography matching (MMA at 1…10 px, overall / ``i_`` / ``v_``),
 the HPatches patch tasks (verification / matching / retrieval mAP; on the real ``hpatches-release``

@@ -40,7 +40,7 @@ class BaseInfo:
 
 
 def _hardtfeat_keys(sd: dict) -> dict:
-    """The HardTFeat checkpoint (DESIGN §3) → kornia ``TFeat`` keys.
+    """The HardTFeat checkpoint (docs/protocols.md) → kornia ``TFeat`` keys.
 
     ``features.0`` → ``features.1``, ``features.3`` → ``features.4``, and the 8×8 convolution
     ``classifier.1`` (128×64×8×8) → the linear ``descr.0`` (128×4096); ``SIFT.*`` is unused.

@@ -1,6 +1,6 @@
 """NinjaNet Θ: the small encoder that maps a base descriptor to a NinjaDesc of the same size.
 
-DESIGN §3, at the defaults dim=128, hidden=256, N=1, dropout=0.1 (264,064 parameters)::
+The paper's architecture (docs/protocols.md), at the defaults dim=128, hidden=256, N=1, dropout=0.1 (264,064 parameters)::
 
     pre : Linear(dim, h) → ReLU → BatchNorm1d(h) → Linear(h, dim)
     core: [Linear(dim, h) → ReLU → Linear(h, h) → ReLU → Linear(h, dim)] × N

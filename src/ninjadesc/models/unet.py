@@ -1,4 +1,4 @@
-"""Inversion UNet Φ: sparse descriptor map → RGB image (DESIGN §3).
+"""Inversion UNet Φ: sparse descriptor map → RGB image (docs/protocols.md).
 
 Blocks of [conv3×3 → BN → ReLU]×2; max-pool down; nearest ×2 up + conv3×3 → BN → ReLU; skip
 concatenation; 1×1 head to 3 channels; sigmoid to [0, 1]. ``widths`` lists the channels per level

@@ -1,4 +1,4 @@
-"""The three training stages of NinjaDesc (DESIGN §1, §3; Algorithm 1 corrected).
+"""The three training stages of NinjaDesc (docs/protocols.md; Algorithm 1 corrected).
 
 1. Utility initialisation: NinjaNet Θ on patch pairs (base frozen), SOS loss; keep the epoch with
    the lowest validation FPR95.
