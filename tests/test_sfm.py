@@ -65,6 +65,28 @@ def test_ratio_test_and_mutual_nn_by_hand():
     assert match_descriptors(a, np.zeros((0, 4), np.float32)).shape == (0, 2)
 
 
+def test_matching_rule_max_distance_chunks_and_groups():
+    rng = np.random.default_rng(0)
+    unit = lambda x: x / np.linalg.norm(x, axis=1, keepdims=True)  # noqa: E731
+    a = unit(rng.normal(size=(300, 32))).astype(np.float32)
+    b = unit(a + 0.05 * rng.normal(size=a.shape)).astype(np.float32)
+    full = match_descriptors(a, b, 0.8, 0.7)
+    assert len(full) > 250 and (full[:, 0] == full[:, 1]).mean() == 1.0
+    for chunk in (1, 7, 1000):  # chunking the N × M similarity changes nothing
+        assert np.array_equal(match_descriptors(a, b, 0.8, 0.7, chunk=chunk), full)
+    angle = np.arccos(np.clip((a * b).sum(1), -1, 1))
+    cut = float(np.median(angle))
+    kept = match_descriptors(a, b, max_distance=cut)
+    assert set(kept[:, 0]) == set(np.nonzero(angle <= cut)[0]) & set(match_descriptors(a, b)[:, 0])
+    # a map whose points have two near-identical views: per observation the ratio test rejects every
+    # true match (the second neighbour is the same point); per point it keeps them
+    views = np.concatenate([b, unit(b + 0.01 * rng.normal(size=b.shape))]).astype(np.float32)
+    point = np.concatenate([np.arange(300), np.arange(300)])
+    assert len(match_descriptors(a, views, 0.8)) < 10
+    grouped = match_descriptors(a, views, 0.8, groups=point, chunk=64)
+    assert len(grouped) > 250 and (grouped[:, 0] == grouped[:, 1]).all()
+
+
 def test_pair_list_errors(tmp_path):
     p = tmp_path / "pairs.txt"
     p.write_text("a.jpg b.jpg\n# comment\nb.jpg a.jpg\nb.jpg c.jpg  # trailing\n")
@@ -96,6 +118,14 @@ def test_camera_file_errors(tmp_path):
     (tmp_path / "b.jpg.camera").unlink()
     with pytest.raises(NinjaError, match="not in the scene: a.jpg"):
         read_gt(tmp_path, ["c.jpg"])
+    # K is in the ground truth's pixels: an image of another size is refused, not paired with it
+    from PIL import Image
+
+    Image.new("RGB", (100, 80)).save(tmp_path / "a.jpg")
+    assert read_gt(tmp_path, ["a.jpg"], tmp_path)["a.jpg"].size == (100, 80)
+    Image.new("RGB", (200, 160)).save(tmp_path / "a.jpg")
+    with pytest.raises(NinjaError, match=r"a.jpg is 200×160 but .*a.jpg.camera is for 100×80 images"):
+        read_gt(tmp_path, ["a.jpg"], tmp_path)
 
 
 # ----------------------------------------------------------------------------- real pycolmap
@@ -122,19 +152,63 @@ def test_sfm_registers_a_real_scene_and_matches_ground_truth(small_scene, tmp_pa
         assert again[key] == m[key], key
 
 
+@pytest.fixture(scope="module")
+def query_scene(tmp_path_factory):
+    """Seven fountain images and one of Herz-Jesu (``zz_other.jpg``, sorted last) with their ground
+    truth: with every 2nd image a query, three fountain queries and one from another building."""
+    src = shared_path("data", "sfm", "strecha_fountain-P11")
+    other = shared_path("data", "sfm", "strecha_herzjesu-P25")
+    root = tmp_path_factory.mktemp("queries")
+    (root / "images").mkdir()
+    (root / "gt").mkdir()
+    for i in range(7):
+        name = f"{i:04d}.jpg"
+        shutil.copy(src / "images" / name, root / "images" / name)
+        shutil.copy(src / "gt_cameras" / f"{name}.camera", root / "gt" / f"{name}.camera")
+    shutil.copy(other / "images" / "0000.jpg", root / "images" / "zz_other.jpg")
+    shutil.copy(other / "gt_cameras" / "0000.jpg.camera", root / "gt" / "zz_other.jpg.camera")
+    return root
+
+
 @pytest.mark.shared
-def test_localize_against_a_ground_truth_map(small_scene, tmp_path):
+def test_localize_against_a_ground_truth_map(query_scene, tmp_path):
+    from ninjadesc.data.colmap_pairs import colmap_pairs, model_files
     from ninjadesc.sfm.localize import run_localize
 
-    m = run_localize(tiny(), small_scene, small_scene / "gt", "raw:sift", tmp_path / "loc", query_every=3)
-    assert m["n_queries"] == 1 and m["n_mapping"] == 4
-    q = m["per_query"]["0002.jpg"]
-    assert q["localized"] and q["num_inliers"] >= 20
-    assert q["position_error_m"] < 0.25 and q["rotation_error_deg"] < 2
-    assert m["recall"]["0.25m,2deg"] == 1.0 and m["n_localized"] == 1
-    assert m["map"]["points3d"] > 100
+    cfg = tiny().with_overrides({"sfm.ratio": 0.8})  # the ratio test must keep true 2D–3D matches
+    m = run_localize(cfg, query_scene, query_scene / "gt", "raw:sift", tmp_path / "loc", query_every=2)
+    assert m["n_queries"] == 4 and m["n_mapping"] == 4
+    for q in ("0001.jpg", "0003.jpg", "0005.jpg"):
+        r = m["per_query"][q]
+        assert r["localized"] and r["num_inliers"] >= 20, (q, r)
+        assert r["position_error_m"] < 0.25 and r["rotation_error_deg"] < 2, (q, r)
+    bad = m["per_query"]["zz_other.jpg"]  # another building: no pose near its true one
+    assert not bad["localized"] or bad["position_error_m"] > 5 or bad["rotation_error_deg"] > 10, bad
+    assert m["recall"] == {"0.25m,2deg": 0.75, "0.5m,5deg": 0.75, "5m,10deg": 0.75}  # the failure counts
+    assert m["n_localized"] == 3 + bad["localized"]
+    assert m["map"]["points3d"] > 40  # four images two apart, at the tiny preset's 400 px
+    # the map is a colmap: training source like an SfM model (images found, keypoint shapes real)
+    db, root = model_files(tmp_path / "loc" / "map")
+    assert db == tmp_path / "loc" / "database.db" and root == (query_scene / "images").resolve()
+    with pycolmap.Database.open(str(db)) as database:
+        assert np.asarray(database.read_keypoints(1)).shape[1] == 6
+    assert colmap_pairs([tmp_path / "loc" / "map"], 20, seed=0).a.shape == (20, 1, 32, 32)
     with pytest.raises(NinjaError, match="at least 2"):
-        run_localize(tiny(), small_scene, small_scene / "gt", "raw:sift", tmp_path / "x", query_every=1)
+        run_localize(tiny(), query_scene, query_scene / "gt", "raw:sift", tmp_path / "x", query_every=1)
+
+
+@pytest.mark.shared
+def test_ground_truth_of_another_image_size_is_refused(small_scene, tmp_path):
+    gt = tmp_path / "gt"
+    shutil.copytree(small_scene / "gt", gt)
+    cam = (gt / "0001.jpg.camera").read_text().split()
+    (gt / "0001.jpg.camera").write_text(" ".join(cam[:24] + ["3072", "2048"]))
+    for cmd in (["sfm", "--gt", str(gt)], ["localize", "--gt", str(gt)]):
+        r = CliRunner().invoke(cli, [*cmd, "--images", str(small_scene), "--descriptor", "raw:sift", "--preset",
+                                     "tiny", "--out", str(tmp_path / cmd[0])])
+        assert r.exit_code == 2, r.output
+        assert "0001.jpg is 1536×1024 but" in r.output and "is for 3072×2048 images" in r.output
+        assert "Traceback" not in r.output and not (tmp_path / cmd[0] / "features.h5").exists()
 
 
 @pytest.mark.shared
@@ -188,6 +262,16 @@ def test_bad_scenes_say_what_is_wrong_and_keep_their_files(small_scene, tmp_path
     assert m["registered_images"] == 0 and m["model"] is None and "no model" in m["failure"]
     for f in ("features.h5", "database.db", "metrics.json", "pairs.txt"):
         assert (tmp_path / "o4" / f).exists()
+    # an --out folder with a COLMAP project ninjadesc did not write: refused, every file kept
+    (tmp_path / "project").mkdir()
+    (tmp_path / "project" / "database.db").write_text("the user's database\n")
+    with pytest.raises(NinjaError, match="already holds database.db that ninjadesc did not write"):
+        run_sfm(tiny(), unrelated, "raw:sift", tmp_path / "project")
+    assert (tmp_path / "project" / "database.db").read_text() == "the user's database\n"
+    assert sorted(p.name for p in (tmp_path / "project").iterdir()) == ["database.db"]
+    # its own output folder is the project's to replace
+    again = run_sfm(tiny(), unrelated, "raw:sift", tmp_path / "o4")
+    assert again["mean_keypoints"] == m["mean_keypoints"]
     # ground truth for an image that is not there
     gt = tmp_path / "gt"
     shutil.copytree(small_scene / "gt", gt)
@@ -223,6 +307,20 @@ def test_export_colmap_round_trip(photo_sets, tmp_path):
             assert (cam.width, cam.height) == feats[n].image_size
         got = db.read_matches(images[a].image_id, images[b].image_id)
         assert {tuple(x) for x in got.tolist()} == {(i, 4 - i) for i in range(5)}
+    # an existing database is the user's: refused, kept byte for byte, unless --overwrite
+    before = (tmp_path / "db.db").read_bytes()
+    for db in (tmp_path / "db.db", tmp_path / "notes.txt"):
+        if not db.exists():
+            db.write_text("a user's file\n")
+            before_other = db.read_bytes()
+        r = runner.invoke(cli, ["export-colmap", "--features", str(tmp_path / "f.h5"), "--database", str(db)])
+        assert r.exit_code == 2 and "already exists; pass --overwrite" in r.output and "Traceback" not in r.output
+    assert (tmp_path / "db.db").read_bytes() == before and (tmp_path / "notes.txt").read_bytes() == before_other
+    r = runner.invoke(cli, ["export-colmap", "--features", str(tmp_path / "f.h5"),
+                            "--database", str(tmp_path / "db.db"), "--overwrite"])
+    assert r.exit_code == 0, r.output
+    with pycolmap.Database.open(str(tmp_path / "db.db")) as db:
+        assert db.num_images() == len(names) and db.num_matched_image_pairs() == 0  # replaced: no --matches now
     with h5py.File(tmp_path / "bad.h5", "w") as f:
         f.create_group("nope.jpg").create_group(b).create_dataset("matches0", data=m0)
     r = runner.invoke(cli, ["export-colmap", "--features", str(tmp_path / "f.h5"), "--matches",
@@ -251,7 +349,7 @@ def test_bench_adds_sfm_and_localisation_rows(small_scene, photo_sets, sequences
     assert set(rows) == {"raw", "lam_1"}
     for key in rows:
         assert rows[key]["sfm"]["n_images"] == 4 and "recall" in rows[key]["sfm"]
-        assert rows[key]["localize"]["n_queries"] == 1
+        assert rows[key]["localize"]["n_queries"] == 2  # every 2nd of 4 images
         assert (tmp_path / "b" / "sift" / key / "sfm" / "fountain" / "database.db").is_file()
     assert rows["raw"]["sfm"]["registered_images"] >= 3
     assert "## SfM and localisation" in (tmp_path / "b" / "report.md").read_text()
@@ -265,24 +363,53 @@ def test_colmap_models_give_real_multi_view_pairs(small_scene, tmp_path):
     import torch
 
     from ninjadesc.data.colmap_pairs import colmap_pairs, model_files
+    from ninjadesc.data.images import read_image, to_gray
+    from ninjadesc.evaluation.spec import resolve
     from ninjadesc.features.descriptors import build_base
+    from ninjadesc.features.patches import extract_patches
+    from ninjadesc.sfm.features import extract_scene
     from ninjadesc.sfm.reconstruct import run_sfm
 
     m = run_sfm(tiny(), small_scene, "raw:sift", tmp_path / "sfm")
     model = tmp_path / "sfm" / m["model"]
     db, root = model_files(model)
     assert db == tmp_path / "sfm" / "database.db" and root == (small_scene / "images").resolve()
-    with pycolmap.Database.open(str(db)) as database:  # keypoints carry their affine shapes
-        assert np.asarray(database.read_keypoints(1)).shape[1] == 6
+    # the database holds each keypoint's own frame: the DoG frames of an independent extraction
+    # (kornia's, 6 σ in radius) as COLMAP's σ-sized affine shapes, at COLMAP's pixel-corner origin
+    names = sorted(p.name for p in (small_scene / "images").iterdir())
+    frames: dict = {}
+    feats = extract_scene(resolve("raw:sift"), root, names, tiny(), frames=frames)
+    with pycolmap.Database.open(str(db)) as database:
+        ids = {im.name: im.image_id for im in database.read_all_images()}
+        for n in names:
+            kp = np.asarray(database.read_keypoints(ids[n]))
+            assert kp.shape == (len(feats[n].keypoints), 6)
+            assert np.allclose(kp[:, :2], feats[n].keypoints + 0.5, atol=1e-3)
+            assert np.allclose(kp[:, 2:], frames[n].reshape(-1, 4) / 6.0, rtol=1e-4, atol=1e-4)
     pairs = colmap_pairs([model], 300, seed=0)
     assert pairs.a.shape == pairs.p.shape == (300, 1, 32, 32) and pairs.xy.shape == (300, 2)
     assert torch.equal(pairs.a, colmap_pairs([model], 300, seed=0).a)  # seeded
+    # each anchor is a keypoint of its image, cut with that keypoint's frame
+    assert torch.unique(pairs.group).tolist() == list(range(len(names)))  # group k: the k-th image id
+    for k in range(0, 300, 15):
+        n = names[int(pairs.group[k])]
+        idx = int(np.argmin(np.linalg.norm(feats[n].keypoints - pairs.xy[k].numpy(), axis=1)))
+        assert np.linalg.norm(feats[n].keypoints[idx] - pairs.xy[k].numpy()) < 1e-3
+        laf = torch.cat([torch.from_numpy(frames[n][idx]).float(), pairs.xy[k].view(2, 1)], 1)[None]
+        gray = to_gray(read_image(root / n))
+        assert (extract_patches(gray, laf)[0] - pairs.a[k]).abs().max() < 1e-2  # shapes stored as float32
     # two views of one 3D point look alike: their SIFT descriptors are far closer than random pairs
     sift = build_base("sift")
     da, dp = sift.describe(pairs.a), sift.describe(pairs.p)
     pos = (da - dp).norm(dim=1).median()
     neg = (da - dp.roll(1, 0)).norm(dim=1).median()
-    assert pos < 0.75 * neg
+    assert pos < 0.6 * neg, (pos, neg)
+    # a feature file has positions only: its database holds no made-up (zero) shapes, and its pairs
+    # are cut with the documented upright fallback frame
+    f = run_sfm(tiny(), small_scene, f"file:{tmp_path / 'sfm' / 'features.h5'}", tmp_path / "file")
+    with pycolmap.Database.open(str(tmp_path / "file" / "database.db")) as database:
+        assert np.asarray(database.read_keypoints(1)).shape[1] == 2
+    assert f["registered_images"] >= 4
     with pytest.raises(NinjaError, match="not a COLMAP model folder"):
         model_files(tmp_path)
     # mixed with generated pairs in equal shares, groups kept apart

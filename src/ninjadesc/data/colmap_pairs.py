@@ -22,11 +22,9 @@ import torch
 
 from ninjadesc.data.images import read_image, to_gray
 from ninjadesc.data.pairs import PatchPairs
+from ninjadesc.features.colmap import FALLBACK_RADIUS, lafs_from_colmap  # noqa: F401 (FALLBACK_RADIUS: documented here)
 from ninjadesc.features.patches import extract_patches
 from ninjadesc.utils import NinjaError, make_generator, progress
-
-FALLBACK_RADIUS = 16.0  # pixels: one image pixel per patch pixel for a 32-px patch
-
 
 def _find_up(model: Path, name: str) -> Path | None:
     for d in (model, model.parent, model.parent.parent):
@@ -61,25 +59,6 @@ def model_files(model: str | Path) -> tuple[Path, Path]:
     if not root.is_dir():
         raise NinjaError(f"the images of {model} should be in {root}, which does not exist")
     return db, root
-
-
-def _frames(kp: np.ndarray) -> torch.Tensor:
-    """COLMAP keypoints ``(N, 2|4|6)`` (pixel-corner origin) → kornia LAFs ``(N, 2, 3)`` in our
-    pixel-centre convention."""
-    from ninjadesc.sfm.database import LAF_PER_SIGMA
-
-    n = kp.shape[0]
-    lafs = torch.zeros(n, 2, 3, dtype=torch.float32)
-    lafs[:, :, 2] = torch.from_numpy(kp[:, :2].astype(np.float32)) - 0.5
-    if kp.shape[1] == 6:
-        lafs[:, :, :2] = torch.from_numpy(kp[:, 2:6].astype(np.float32)).view(n, 2, 2) * LAF_PER_SIGMA
-    elif kp.shape[1] == 4:  # x, y, scale, orientation
-        s, o = kp[:, 2] * LAF_PER_SIGMA, kp[:, 3]
-        rot = np.stack([np.cos(o), -np.sin(o), np.sin(o), np.cos(o)], 1).reshape(n, 2, 2)
-        lafs[:, :, :2] = torch.from_numpy((rot * s[:, None, None]).astype(np.float32))
-    else:
-        lafs[:, 0, 0] = lafs[:, 1, 1] = FALLBACK_RADIUS
-    return lafs
 
 
 def colmap_pairs(models: list[str | Path], n_pairs: int, seed: int) -> PatchPairs:
@@ -118,7 +97,7 @@ def colmap_pairs(models: list[str | Path], n_pairs: int, seed: int) -> PatchPair
         db, root, names = dbs[mi]
         with pycolmap.Database.open(str(db)) as database:
             kp = np.asarray(database.read_keypoints(image_id))
-        lafs = _frames(kp[idx])
+        lafs = lafs_from_colmap(kp[idx])
         gray = to_gray(read_image(root / names[image_id]))
         for k, p_, c in zip(idx, extract_patches(gray, lafs), lafs[:, :, 2]):
             patch[(mi, image_id, k)], xy[(mi, image_id, k)] = p_, c

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ninjadesc.features.colmap import colmap_keypoints
 from ninjadesc.utils import NinjaError
 
 
@@ -21,11 +22,6 @@ def require_pycolmap():
     return pycolmap
 
 
-# kornia's DoG frames are 6 σ in radius (its detector's mr_size); COLMAP's affine keypoint shapes
-# are σ-sized (its SIFT stores the scale σ and the orientation)
-LAF_PER_SIGMA = 6.0
-
-
 def default_camera(w: int, h: int) -> tuple[str, list[float]]:
     """COLMAP's default guess for an unknown camera: SIMPLE_RADIAL, focal 1.2 × the longer side."""
     return "SIMPLE_RADIAL", [1.2 * max(w, h), w / 2.0, h / 2.0, 0.0]
@@ -38,41 +34,57 @@ def pinhole(K: np.ndarray) -> tuple[str, list[float]]:
 def write_database(path: str | Path, sizes: dict[str, tuple[int, int]], keypoints: dict[str, np.ndarray],
                    matches: dict[tuple[str, str], np.ndarray] | None = None,
                    cameras: dict[str, tuple[str, list[float]]] | None = None,
-                   shapes: dict[str, np.ndarray] | None = None) -> dict[str, int]:
-    """A new COLMAP database at ``path`` (replacing one there): one camera, rig and frame per image,
-    keypoints ``(N, 2)`` in original pixels with centres at integers (stored +0.5, COLMAP's
-    convention), and raw matches ``(K, 2)`` per image pair. ``cameras`` gives ``(model, params)``
-    per image (default: :func:`default_camera`); ``shapes`` the keypoints' affine frames
-    ``(N, 2, 2)`` in kornia's convention, stored as COLMAP's affine keypoints
-    ``(x, y, a11, a12, a21, a22)`` (divided by :data:`LAF_PER_SIGMA`). Returns ``{name: image_id}``."""
+                   shapes: dict[str, np.ndarray] | None = None, *, overwrite: bool = False,
+                   shared_camera: bool = False) -> dict[str, int]:
+    """A new COLMAP database at ``path``: a camera, rig and frame per image, keypoints ``(N, 2)``
+    in original pixels with centres at integers (stored in COLMAP's convention,
+    :mod:`ninjadesc.features.colmap`), and raw matches ``(K, 2)`` per image pair. ``cameras`` gives
+    ``(model, params)`` per image (default: :func:`default_camera`); with ``shared_camera``, images
+    of one size without a given camera share one camera (and rig), as COLMAP's ``camera_mode``
+    SINGLE does. ``shapes`` gives the keypoints' affine frames ``(N, 2, 2)`` (kornia's convention)
+    per image; images without them are stored as positions only.
+
+    An existing file is refused unless ``overwrite`` (callers pass it only for a database they
+    wrote themselves). Returns ``{name: image_id}``."""
     pc = require_pycolmap()
     path = Path(path)
+    if path.exists() and not overwrite:
+        raise NinjaError(f"{path} already exists; pass --overwrite to replace it or choose a new database path")
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
         path.unlink()
     ids: dict[str, int] = {}
+    shared: dict[tuple[int, int], int] = {}  # (w, h) → camera id (= rig id)
     with pc.Database.open(str(path)) as db:
         for name, (w, h) in sizes.items():
-            model, params = (cameras or {}).get(name) or default_camera(w, h)
-            cam = pc.Camera(model=model, width=int(w), height=int(h), params=params)
-            cam.has_prior_focal_length = cameras is not None and name in cameras
-            cam.camera_id = db.write_camera(cam)
-            rig = pc.Rig()
-            rig.add_ref_sensor(cam.sensor_id)
-            rig_id = db.write_rig(rig)
-            image = pc.Image(name=name, camera_id=cam.camera_id)
+            given = (cameras or {}).get(name)
+            rig_id = shared.get((int(w), int(h))) if shared_camera and given is None else None
+            if rig_id is None:
+                model, params = given or default_camera(w, h)
+                cam = pc.Camera(model=model, width=int(w), height=int(h), params=params)
+                cam.has_prior_focal_length = given is not None
+                cam.camera_id = db.write_camera(cam)
+                rig = pc.Rig()
+                rig.add_ref_sensor(cam.sensor_id)
+                rig_id = db.write_rig(rig)
+                if rig_id != cam.camera_id:  # localize relies on trivial ids
+                    raise NinjaError(f"{path}: COLMAP gave rig {rig_id} to camera {cam.camera_id}; "
+                                     "write into a new database")
+                if shared_camera and given is None:
+                    shared[(int(w), int(h))] = rig_id
+            image = pc.Image(name=name, camera_id=rig_id)
             image.image_id = db.write_image(image)
             frame = pc.Frame()
             frame.rig_id = rig_id
             frame.add_data_id(image.data_id)
             frame_id = db.write_frame(frame)
-            if rig_id != cam.camera_id or frame_id != image.image_id:  # localize relies on trivial ids
-                raise NinjaError(f"{path}: COLMAP gave rig {rig_id} / frame {frame_id} to camera {cam.camera_id} / "
-                                 f"image {image.image_id}; write into a new database")
-            kp = np.asarray(keypoints[name], np.float32).reshape(-1, 2) + 0.5
-            if shapes is not None and name in shapes:
-                a = np.asarray(shapes[name], np.float32).reshape(-1, 4) / LAF_PER_SIGMA
-                kp = np.concatenate([kp, a], axis=1)
+            if frame_id != image.image_id:
+                raise NinjaError(f"{path}: COLMAP gave frame {frame_id} to image {image.image_id}; "
+                                 "write into a new database")
+            try:
+                kp = colmap_keypoints(keypoints[name], (shapes or {}).get(name))
+            except ValueError as e:
+                raise NinjaError(f"{name}: {e}") from e
             db.write_keypoints(image.image_id, kp)
             ids[name] = image.image_id
         for (a, b), m in (matches or {}).items():
@@ -86,11 +98,12 @@ def write_pairs_file(path: str | Path, pairs: list[tuple[str, str]]) -> None:
     Path(path).write_text("".join(f"{a} {b}\n" for a, b in pairs))
 
 
-def verify(database: str | Path, pairs_file: str | Path, seed: int = 0) -> int:
-    """COLMAP's two-view geometric verification of the listed pairs (RANSAC seeded); returns the
+def verify(database: str | Path, pairs_file: str | Path, seed: int = 0, options=None) -> int:
+    """COLMAP's two-view geometric verification of the listed pairs (``options``: a
+    ``pycolmap.TwoViewGeometryOptions``, COLMAP's defaults when None; RANSAC seeded); returns the
     verified pairs."""
     pc = require_pycolmap()
-    opts = pc.TwoViewGeometryOptions()
+    opts = options if options is not None else pc.TwoViewGeometryOptions()
     opts.ransac.random_seed = seed
     pc.verify_matches(str(database), str(pairs_file), opts)
     with pc.Database.open(str(database)) as db:
@@ -123,11 +136,15 @@ def read_hloc_matches(path: str | Path, names: list[str]) -> dict[tuple[str, str
     return out
 
 
-def export_colmap(features: str | Path, database: str | Path, matches: str | Path | None = None) -> dict[str, int]:
+def export_colmap(features: str | Path, database: str | Path, matches: str | Path | None = None,
+                  overwrite: bool = False) -> dict[str, int]:
     """A feature file (hloc layout) and optionally an hloc match file into a new COLMAP database
-    (default cameras; keypoints only — COLMAP's own matcher needs its uint8 SIFT descriptors)."""
+    (default cameras; keypoints only — COLMAP's own matcher needs its uint8 SIFT descriptors). An
+    existing database is refused unless ``overwrite``."""
     from ninjadesc.features.featurefile import open_features
 
+    if Path(database).exists() and not overwrite:  # before the work, and never the user's file
+        raise NinjaError(f"{database} already exists; pass --overwrite to replace it or choose a new --database")
     ff = open_features(features)
     sizes, kps = {}, {}
     for name, f in ff:
@@ -139,6 +156,6 @@ def export_colmap(features: str | Path, database: str | Path, matches: str | Pat
         for (a, b), mm in m.items():
             if len(mm) and (mm[:, 0].max() >= len(kps[a]) or mm[:, 1].max() >= len(kps[b])):
                 raise NinjaError(f"{matches}: pair {a} / {b} indexes keypoints that {features} does not have")
-    write_database(database, sizes, kps, m)
+    write_database(database, sizes, kps, m, overwrite=overwrite)
     return {"images": len(sizes), "keypoints": int(sum(len(k) for k in kps.values())),
             "matched_pairs": len(m) if m else 0}

@@ -20,6 +20,9 @@ from ninjadesc.features.featurefile import ImageFeatures, write_features
 from ninjadesc.utils import NinjaError, progress
 
 
+NATIVE = 1 << 30  # a working size no image reaches
+
+
 def scene_root(folder: str | Path) -> Path:
     """A scene's image folder: ``DIR/images`` where it exists, else ``DIR``."""
     folder = Path(folder)
@@ -44,7 +47,8 @@ def scene_images(folder: str | Path) -> tuple[Path, list[str]]:
 
 def sfm_config(cfg: Config) -> Config:
     """The whole-image extraction settings with the SfM working size and keypoint budget."""
-    return cfg.with_overrides({"images.match_max_side": cfg.sfm.max_side,
+    # max_side 0: native resolution (resize_max_side never upsamples)
+    return cfg.with_overrides({"images.match_max_side": cfg.sfm.max_side or NATIVE,
                                "keypoints.match_max_keypoints": cfg.sfm.max_keypoints,
                                "keypoints.match_detector": "dog"})
 
@@ -53,7 +57,8 @@ def extract_scene(d: Descriptor, root: Path, names: list[str], cfg: Config, out:
                   frames: dict[str, np.ndarray] | None = None) -> dict[str, ImageFeatures]:
     """Features of every image, written to ``out`` (a feature file) when given. ``frames``, when
     given, receives each image's keypoint frames: affine shapes ``(N, 2, 2)`` in original pixels
-    (kornia's convention: 6 σ in radius), for the database."""
+    (kornia's convention: 6 σ in radius), for the database. A feature file (``file:``) has
+    positions only, so its images get no frames (never made-up ones)."""
     if d.kind in ("kponly", "mean-image"):
         raise NinjaError(f"{d.spec} has no descriptors to match; SfM needs raw:NAME, a run folder or file:PATH")
     wcfg = sfm_config(cfg)
@@ -62,7 +67,7 @@ def extract_scene(d: Descriptor, root: Path, names: list[str], cfg: Config, out:
         img = read_image(root / name)
         kp, desc, scale = features_for_image(d, name, img, wcfg)
         xy = to_native(kp.xy, scale).float().numpy()
-        if frames is not None:
+        if frames is not None and d.kind != "file":
             frames[name] = (kp.lafs[:, :, :2].double() / torch.tensor(scale, dtype=torch.float64).view(1, 2, 1)).numpy()
         feats[name] = ImageFeatures(xy, kp.scores.float().numpy(), desc.float().numpy().astype(np.float32),
                                     (int(img.shape[-1]), int(img.shape[-2])))

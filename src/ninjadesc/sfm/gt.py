@@ -51,9 +51,11 @@ def read_camera_file(path: str | Path) -> GtCamera:
     return GtCamera(K, R, C, (int(w), int(h)))
 
 
-def read_gt(folder: str | Path, image_names: list[str]) -> dict[str, GtCamera]:
+def read_gt(folder: str | Path, image_names: list[str], image_root: str | Path | None = None) -> dict[str, GtCamera]:
     """The ground truth of a scene: ``{image name: camera}`` for every ``.camera`` file in
-    ``folder``. Refuses files that name images the scene does not have."""
+    ``folder``. Refuses files that name images the scene does not have and, with ``image_root``,
+    files whose image size is not the size of the image on disk (K is in the GT's pixels: pairing it
+    with a resized image gives silently wrong poses)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise NinjaError(f"ground-truth folder {folder} does not exist")
@@ -65,7 +67,21 @@ def read_gt(folder: str | Path, image_names: list[str]) -> dict[str, GtCamera]:
     if unknown:
         raise NinjaError(f"{folder} has ground truth for {len(unknown)} image(s) that are not in the scene: "
                          f"{', '.join(unknown[:5])}")
+    if image_root is not None:
+        check_image_sizes(gt, Path(folder), Path(image_root))
     return gt
+
+
+def check_image_sizes(gt: dict[str, GtCamera], folder: Path, image_root: Path) -> None:
+    from PIL import Image
+
+    for name, cam in gt.items():
+        with Image.open(image_root / name) as im:  # the header only: no decoding
+            size = im.size
+        if size != cam.size:
+            raise NinjaError(f"{image_root / name} is {size[0]}×{size[1]} but {folder / (name + '.camera')} is for "
+                             f"{cam.size[0]}×{cam.size[1]} images: use the ground truth of these images (scale K "
+                             f"and w h in the .camera file with the image)")
 
 
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:

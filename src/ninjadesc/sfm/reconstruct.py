@@ -1,7 +1,8 @@
 """``ninjadesc sfm``: features → COLMAP database → verification → incremental mapping → metrics.
 
 Output folder: ``features.h5``, ``database.db``, ``pairs.txt`` (the pairs written, with at least
-``sfm.min_matches`` matches), ``sparse/<k>/`` (every model COLMAP made), ``metrics.json``.
+``sfm.min_matches`` matches), ``sparse/<k>/`` (every model COLMAP made), ``metrics.json``; with
+``colmap-sift`` or the ``colmap`` reference also ``colmap_features.db`` (COLMAP's extraction).
 """
 
 from __future__ import annotations
@@ -17,25 +18,17 @@ import numpy as np
 from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config
 from ninjadesc.evaluation.spec import resolve
-from ninjadesc.sfm.database import require_pycolmap, verify, write_database, write_pairs_file
+from ninjadesc.sfm import colmap_sift
+from ninjadesc.sfm.database import require_pycolmap
 from ninjadesc.sfm.features import extract_scene, scene_images
 from ninjadesc.sfm.gt import GtCamera, pose_summary, read_gt, rotation_error_deg
-from ninjadesc.sfm.matching import exhaustive_pairs, match_descriptors, read_pairs
-from ninjadesc.utils import environment, progress, write_json
+from ninjadesc.sfm.matching import exhaustive_pairs, read_pairs
+from ninjadesc.sfm.pipeline import build_database, check_output_folder, match_scene  # noqa: F401 (match_scene: callers)
+from ninjadesc.utils import NinjaError, environment, write_json
 
 log = logging.getLogger("ninjadesc")
 
 MIN_MODEL_SIZE = 3  # COLMAP's default (10) would discard whole models of small scenes
-
-
-def match_scene(feats: dict, pairs: list[tuple[str, str]], cfg: Config) -> dict[tuple[str, str], np.ndarray]:
-    """Matches of every listed pair with at least ``sfm.min_matches`` of them."""
-    out = {}
-    for a, b in progress(pairs, desc="match", unit="pair"):
-        m = match_descriptors(feats[a].descriptors, feats[b].descriptors, cfg.sfm.ratio)
-        if len(m) >= cfg.sfm.min_matches:
-            out[(a, b)] = m
-    return out
 
 
 def mapper_options(cfg: Config):
@@ -89,34 +82,51 @@ def align_and_score(rec, gt: dict[str, GtCamera], cfg: Config) -> dict[str, Any]
     return res
 
 
-def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir: str | Path | None = None,
-            pairs_file: str | Path | None = None, weights: str | Path | None = None) -> dict[str, Any]:
-    pc = require_pycolmap()
-    t0 = time.perf_counter()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    root, names = scene_images(images)
-    gt = read_gt(gt_dir, names) if gt_dir is not None else None
+def scene_features(spec: str, weights: str | Path | None, root: Path, names: list[str], cfg: Config, out: Path
+                   ) -> tuple[dict, dict[str, np.ndarray]]:
+    """Features of every image by ``spec`` (``colmap-sift`` or any descriptor spec) written to
+    ``out/features.h5``, and their keypoint frames ``(N, 2, 2)`` where they have real ones."""
+    if spec == colmap_sift.COLMAP_SIFT:
+        return colmap_sift.colmap_features(out / colmap_sift.FEATURE_DB, root, names, cfg, out / "features.h5")
     d = resolve(spec, weights)
     frames: dict[str, np.ndarray] = {}
     feats = extract_scene(d, root, names, cfg, out / "features.h5", frames)
+    return feats, frames
+
+
+def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir: str | Path | None = None,
+            pairs_file: str | Path | None = None, weights: str | Path | None = None) -> dict[str, Any]:
+    """SfM of a scene with ``spec`` (a descriptor spec, ``colmap-sift`` or the ``colmap``
+    reference); writes the output folder (module docstring) and returns its metrics."""
+    pc = require_pycolmap()
+    t0 = time.perf_counter()
+    out = Path(out)
+    check_output_folder(out)
+    root, names = scene_images(images)
+    gt = read_gt(gt_dir, names, root) if gt_dir is not None else None
     pairs = read_pairs(pairs_file, names) if pairs_file else exhaustive_pairs(names)
-    matches = match_scene(feats, pairs, cfg)
+    out.mkdir(parents=True, exist_ok=True)
     db = out / "database.db"
-    write_database(db, {n: f.image_size for n, f in feats.items()}, {n: f.keypoints for n, f in feats.items()},
-                   matches, shapes=frames)
-    write_pairs_file(out / "pairs.txt", list(matches))
-    verified = verify(db, out / "pairs.txt", cfg.runtime.seed) if matches else 0
+    if spec == colmap_sift.COLMAP:
+        if pairs_file:
+            raise NinjaError("the colmap reference matches every pair (COLMAP's exhaustive matcher); drop --pairs")
+        front = colmap_sift.colmap_front_end(out, root, names, cfg)
+        verified = front["verified_pairs"]
+        counts = {**front, "mean_matches": None}
+    else:
+        feats, frames = scene_features(spec, weights, root, names, cfg, out)
+        sdb = build_database(out, feats, pairs, cfg, shapes=frames)
+        verified = sdb.verified
+        counts = {"matched_pairs": len(sdb.matches), "verified_pairs": verified,
+                  "mean_keypoints": float(np.mean([len(f.keypoints) for f in feats.values()])),
+                  "mean_matches": float(np.mean([len(m) for m in sdb.matches.values()])) if sdb.matches else 0.0}
     t_map = time.perf_counter()
     sparse = out / "sparse"
     sparse.mkdir(exist_ok=True)
     models = pc.incremental_mapping(str(db), str(root), str(sparse), mapper_options(cfg)) if verified else {}
     metrics: dict[str, Any] = {
         "descriptor": spec, "images": str(images), "image_root": str(root.resolve()), "n_images": len(names),
-        "pairs": len(pairs), "matched_pairs": len(matches), "verified_pairs": verified,
-        "mean_keypoints": float(np.mean([len(f.keypoints) for f in feats.values()])),
-        "mean_matches": float(np.mean([len(m) for m in matches.values()])) if matches else 0.0,
-        "n_models": len(models), "sfm": dataclasses.asdict(cfg.sfm),
+        "pairs": len(pairs), **counts, "n_models": len(models), "sfm": dataclasses.asdict(cfg.sfm),
         "preset": cfg.preset, "seed": cfg.runtime.seed, "protocol": PROTOCOL_VERSION,
     }
     if models:
