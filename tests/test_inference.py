@@ -295,7 +295,8 @@ def test_speed_rows_are_bounded_in_time(tmp_path):
 
     calls = []
     t = timeit(lambda: calls.append(sum(range(200_000))), repeats=50, budget_s=0.01)
-    assert 1 <= t["repeats"] < 50 and len(calls) == t["repeats"] + 1
+    # a warm-up that alone overruns is the one measurement, else it is not counted
+    assert 1 <= t["repeats"] < 50 and len(calls) - t["repeats"] in (0, 1)
     enc = encode_throughput(get_preset("tiny"), [PROBE_ROWS, 200_000], 5, row_s=0.05)
     big = [r for r in enc["rows"] if r["batch"] == 200_000 and r["path"] in ("eager_fp32", "folded_fp32", "mm_fp32")]
     assert big and all(r["shortened"] and PROBE_ROWS <= r["rows_timed"] < 200_000 and r["repeats"] < 5 for r in big)

@@ -588,8 +588,8 @@ def _int_list(option: str, text: str, example: str) -> list[int]:
 @click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True,
               help="timed repeats per row (the median is reported)")
 @click.option("--row-seconds", type=click.FloatRange(min=0, min_open=True), default=SPEED_ROW_SECONDS,
-              show_default=True, help="the most one row of the encode and match tables may take; slower rows are "
-                                      "timed on fewer repeats or rows, and marked")
+              show_default=True, help="the most one row of the tables may take; slower rows are timed on fewer "
+                                      "repeats (encode: then on fewer rows, and marked)")
 @click.option("--what", default=None,
               help=f"comma-separated sections of {','.join(SPEED_SECTIONS)} [default: all; extract only with "
                    "--images]")

@@ -213,7 +213,8 @@ def _convert_child(src: str, out: str, threads: int, precisions: tuple[str, ...]
     return {"peak_rss_mib_before": before, **res}
 
 
-def extraction_throughput(cfg: Config, images: list[Path], bases: dict[str, str | None], repeats: int) -> dict:
+def extraction_throughput(cfg: Config, images: list[Path], bases: dict[str, str | None], repeats: int,
+                          row_s: float = ROW_SECONDS) -> dict:
     from ninjadesc.data.images import read_image
     from ninjadesc.features.descriptors import build_base
     from ninjadesc.features.extract import extract_image
@@ -223,13 +224,13 @@ def extraction_throughput(cfg: Config, images: list[Path], bases: dict[str, str 
     out = {}
     for name, w in bases.items():
         base = build_base(name, w)
-        whole = timeit(lambda: [extract_image(i, base, cfg) for i in imgs], repeats)
-        crop = timeit(lambda: [compute_sample(i, base, cfg) for i in imgs], repeats)
+        whole = timeit(lambda: [extract_image(i, base, cfg) for i in imgs], repeats, budget_s=row_s)
+        crop = timeit(lambda: [compute_sample(i, base, cfg) for i in imgs], repeats, budget_s=row_s)
         out[name] = {"whole_image": _rate(whole, len(imgs)), "training_crop": _rate(crop, len(imgs))}
     return out
 
 
-def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
+def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float = ROW_SECONDS) -> dict:
     """Attacker steps, and stage 3's joint steps as the preset trains them (images/s), on random
     maps of the preset's shapes: the Θ-step with the preset's L_util settings, adversaries (Φ, and
     Ψ where ``joint_stage.inverse_ratio`` gives it a weight), utility projection and precision,
@@ -293,8 +294,8 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5) -> dict:
             if psi is not None:
                 psi_step(ninja, psi, opt_psi, joint_batches[0])
 
-    att = _rate(timeit(attacker_steps, repeats), steps * cfg.attack.batch)
-    joint = _rate(timeit(joint_steps, repeats), steps * jc.image_batch)
+    att = _rate(timeit(attacker_steps, repeats, budget_s=row_s), steps * cfg.attack.batch)
+    joint = _rate(timeit(joint_steps, repeats, budget_s=row_s), steps * jc.image_batch)
     return {"amp": str(amp).replace("torch.", "") if amp else "fp32", "batch": cfg.attack.batch, "map_size": s,
             "joint_image_batch": jc.image_batch, "joint_patch_batch": jc.patch_batch, "joint_phi_steps": jc.phi_steps,
             "attacker_images_per_s": att, "joint_images_per_s": joint, "joint_with_inverse_adversary": psi is not None,
@@ -309,7 +310,7 @@ SECTIONS = ("encode", "match", "extract", "train", "convert")
 def main(cfg: Config, out: Path | None, images: list[Path], bases: dict[str, str | None], batches: list[int],
          repeats: int, what: tuple[str, ...] = SECTIONS, match_sizes: tuple[int, ...] = (1000, 2000, 4000, 8000),
          convert_size: tuple[int, int] = (1000, 1024), row_s: float = ROW_SECONDS) -> dict[str, Any]:
-    """Every section in ``what``; ``row_s`` bounds each row of the encode and match tables."""
+    """Every section in ``what``; ``row_s`` bounds each row of its tables (see :func:`timeit`)."""
     import tempfile
 
     from ninjadesc.models.inference import native_bf16
@@ -327,9 +328,9 @@ def main(cfg: Config, out: Path | None, images: list[Path], bases: dict[str, str
         if "match" in what:
             res["match"] = match_throughput(list(match_sizes), repeats, row_s)
         if "extract" in what:
-            res["extraction"] = extraction_throughput(cfg, images, bases, repeats)
+            res["extraction"] = extraction_throughput(cfg, images, bases, repeats, row_s)
         if "train" in what:
-            res["training"] = training_throughput(cfg, repeats)
+            res["training"] = training_throughput(cfg, repeats, row_s=row_s)
         if "convert" in what:
             # bf16 where the encode section found it native (or, without it, where the CPU says so)
             bf16 = not res["encode_info"]["bf16_emulated"] if "encode_info" in res else native_bf16()

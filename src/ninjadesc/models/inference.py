@@ -329,7 +329,7 @@ def _auto_path(device: str, shapes: tuple[tuple[int, int], ...] = DEFAULT_SHAPES
     if native_bf16(device):
         log.info("--precision auto: folded bf16 NinjaNet on %s (native bf16 matrix units)", device)
         return "folded_bf16"
-    why = "no native bf16 here (no AVX512-BF16/AMX), so bf16 would be emulated"
+    why = "no native bf16 here: no AVX512-BF16/AMX, bf16 would be emulated"
     if torch.device(device).type != "cpu" or not onnxruntime_available():
         log.info("--precision auto: folded fp32 NinjaNet on %s (%s)", device, why)
         return "folded_fp32"
