@@ -49,6 +49,9 @@ def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tm
     assert att["floor_ssim"] == res["bases"]["sift"]["floor_ssim"]
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "<table>" in html  # self-contained
+    # each λ run records the photos it trained on, so that its attacks can check the test photos are not among them
+    assert set(json.loads((out / "sift" / "lam_2" / "photos.json").read_text())) == {"train", "val"}
+    assert "has no photos.json" not in caplog.text
     # the λ runs started from the one shared stage-2 state
     assert json.loads((out / "sift" / "lam_0" / "metrics.json").read_text())["stages12_from"].endswith("stages12")
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*.safetensors")}

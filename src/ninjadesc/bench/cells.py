@@ -19,7 +19,7 @@ import numpy as np
 
 from ninjadesc import PROTOCOL_VERSION
 from ninjadesc.config import Config, config_difference
-from ninjadesc.data.images import ImageSet
+from ninjadesc.data.images import RUN_PHOTOS, ImageSet
 from ninjadesc.engine import DistInfo
 from ninjadesc.evaluation.attack import run_attack
 from ninjadesc.evaluation.spec import resolve
@@ -407,6 +407,9 @@ class Cells:
                 retire(run, self.out)
             run.mkdir(parents=True, exist_ok=True)
             lcfg.save(run / "config.yaml")
+            # which photos Θ and Φ saw, as `ninjadesc train` records them: attacks refuse to test on them
+            write_json(run / RUN_PHOTOS, {"train": self.images["train"].by_content(),
+                                          "val": self.images["val"].by_content()})
         r3 = train_stage_3(data, theta, phi, run, self.d, resume=True)
         m = {"protocol": PROTOCOL_VERSION, "base": base, "lambda": lam, "train_seed": cfg.runtime.seed,
              "preset": cfg.preset,
