@@ -87,6 +87,22 @@ def test_matching_rule_max_distance_chunks_and_groups():
     assert len(grouped) > 250 and (grouped[:, 0] == grouped[:, 1]).all()
 
 
+def test_camera_groups_follow_size_and_mode(tmp_path):
+    from PIL import Image
+
+    from ninjadesc.sfm.features import camera_groups
+
+    for n, size in (("a.jpg", (64, 48)), ("b.jpg", (64, 48)), ("c.jpg", (48, 64))):
+        Image.new("RGB", size).save(tmp_path / n)
+    names = ["a.jpg", "b.jpg", "c.jpg"]
+    for mode in ("auto", "single"):
+        g = camera_groups(tmp_path, names, mode)
+        assert g["a.jpg"] == g["b.jpg"] != g["c.jpg"], mode
+    assert len(set(camera_groups(tmp_path, names, "per-image").values())) == 3
+    with pytest.raises(NinjaError, match="sfm.camera_mode must be one of auto, single, per-image, got 'one'"):
+        camera_groups(tmp_path, names, "one")
+
+
 def test_pair_list_errors(tmp_path):
     p = tmp_path / "pairs.txt"
     p.write_text("a.jpg b.jpg\n# comment\nb.jpg a.jpg\nb.jpg c.jpg  # trailing\n")
@@ -147,6 +163,8 @@ def test_sfm_registers_a_real_scene_and_matches_ground_truth(small_scene, tmp_pa
     assert rec.num_reg_images() == m["registered_images"]
     with pycolmap.Database.open(str(tmp_path / "sfm" / "database.db")) as db:
         assert db.num_images() == 5 and db.num_verified_image_pairs() >= 4
+        assert db.num_cameras() == 1  # camera_mode auto: one size, one (absent) EXIF camera
+    assert len(rec.cameras) == 1
     again = run_sfm(tiny(), small_scene, "raw:sift", tmp_path / "again", small_scene / "gt")  # deterministic
     for key in ("registered_images", "points3d", "observations", "mean_reprojection_error", "median_position_error_m"):
         assert again[key] == m[key], key
@@ -209,6 +227,33 @@ def test_ground_truth_of_another_image_size_is_refused(small_scene, tmp_path):
         assert r.exit_code == 2, r.output
         assert "0001.jpg is 1536×1024 but" in r.output and "is for 3072×2048 images" in r.output
         assert "Traceback" not in r.output and not (tmp_path / cmd[0] / "features.h5").exists()
+
+
+@pytest.mark.shared
+def test_colmap_reference_and_colmap_sift_share_one_extraction(small_scene, tmp_path):
+    """``colmap``: COLMAP's own front end; ``colmap-sift``: its features through our matcher."""
+    from ninjadesc.features.featurefile import read_features
+    from ninjadesc.sfm.reconstruct import run_sfm
+
+    ref = run_sfm(tiny(), small_scene, "colmap", tmp_path / "ref", small_scene / "gt")
+    ours = run_sfm(tiny(), small_scene, "colmap-sift", tmp_path / "ours", small_scene / "gt")
+    for m in (ref, ours):
+        assert m["registered_images"] == 5 and m["median_position_error_m"] < 0.1, m
+    a, _ = read_features(tmp_path / "ref" / "features.h5")
+    b, _ = read_features(tmp_path / "ours" / "features.h5")
+    assert sorted(a) == sorted(b)
+    for n in a:  # one extraction: COLMAP's keypoints and unit RootSIFT descriptors
+        assert np.array_equal(a[n].keypoints, b[n].keypoints) and np.array_equal(a[n].descriptors, b[n].descriptors)
+        assert np.allclose(np.linalg.norm(b[n].descriptors, axis=1), 1, atol=1e-5)
+    with pycolmap.Database.open(str(tmp_path / "ours" / "colmap_features.db")) as src, \
+            pycolmap.Database.open(str(tmp_path / "ours" / "database.db")) as db:
+        ids = {im.name: im.image_id for im in src.read_all_images()}
+        for im in db.read_all_images():  # stored back exactly as COLMAP wrote them (origin and shapes)
+            assert np.allclose(db.read_keypoints(im.image_id), src.read_keypoints(ids[im.name]), atol=1e-4)
+        assert len(src.read_keypoints(1)) <= 2 * tiny().sfm.max_keypoints  # its budget, each up to 2 orientations
+        assert src.num_cameras() == db.num_cameras() == 1  # camera_mode auto: one size, no EXIF
+    with pytest.raises(NinjaError, match="drop --pairs"):
+        run_sfm(tiny(), small_scene, "colmap", tmp_path / "x", None, tmp_path / "ours" / "pairs.txt")
 
 
 @pytest.mark.shared

@@ -211,13 +211,17 @@ class EvalConf:
 class SfmConf:
     """``ninjadesc sfm`` / ``localize``: whole-image features, matching and COLMAP settings."""
 
-    max_side: int = 1024  # working resolution: longer side, 0 = native (keypoints are stored in original pixels)
-    max_keypoints: int = 2048  # DoG keypoints per image
+    # defaults measured against COLMAP's own pipeline in docs/sfm.md
+    max_side: int = 0  # working resolution: longer side, 0 = native (keypoints are stored in original pixels)
+    max_keypoints: int = 4000  # DoG keypoints per image (COLMAP's max_num_features for colmap / colmap-sift)
     # matching (every descriptor, and localize's 2D–3D): mutual nearest neighbours, with COLMAP's
     # tests on the angle arccos(d1·d2) between unit descriptors (0 turns a test off)
-    ratio: float = 0.0  # Lowe's ratio test: best angle < ratio × second-best, each way
-    max_distance: float = 0.0  # best angle (radians) at most this
-    shared_camera: bool = False  # images of one size share one camera (COLMAP's camera_mode SINGLE)
+    ratio: float = 0.8  # Lowe's ratio test: best angle < ratio × second-best, each way (COLMAP's max_ratio)
+    max_distance: float = 0.7  # best angle (radians) at most this (COLMAP's max_distance)
+    # auto: images of one size and one EXIF camera (make, model, focal; absent tags count as equal)
+    # share one camera; single: every image of one size; per-image: one camera each (what COLMAP's
+    # own AUTO gives images without EXIF focal: the largest error in docs/sfm.md)
+    camera_mode: str = "auto"
     min_matches: int = 15  # image pairs with fewer matches are not written to the database
     align_max_error_m: float = 0.5  # RANSAC inlier threshold of the similarity to the ground-truth centres
     pose_max_error_px: float = 12.0  # absolute-pose RANSAC threshold (pixels of the original image)

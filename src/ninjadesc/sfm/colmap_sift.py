@@ -5,7 +5,7 @@ database and verification — the same pipeline every other descriptor goes thro
 ``colmap``: COLMAP's whole front end (its extractor and its exhaustive matcher with their
 defaults): the accuracy users get from COLMAP itself, for a reference row beside ours. Both honour
 ``sfm.max_keypoints`` (COLMAP's ``max_num_features``), ``sfm.max_side`` (its ``max_image_size``;
-0: native) and ``sfm.shared_camera`` (its camera mode SINGLE, else PER_IMAGE).
+0: native) and ``sfm.camera_mode`` (one camera where all images share one, else one per image).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from ninjadesc.config import Config
 from ninjadesc.features.colmap import from_colmap_xy, lafs_from_colmap
 from ninjadesc.features.featurefile import ImageFeatures, write_features
 from ninjadesc.sfm.database import require_pycolmap
+from ninjadesc.sfm.features import camera_groups
 
 COLMAP_SIFT = "colmap-sift"  # COLMAP's SIFT features through our matcher
 COLMAP = "colmap"  # COLMAP's whole front end: the reference
@@ -36,7 +37,10 @@ def extract(db: Path, root: Path, names: list[str], cfg: Config) -> None:
     if cfg.sfm.max_side > 0:
         opts.max_image_size = cfg.sfm.max_side
     opts.num_threads = cfg.sfm.threads or -1
-    mode = pc.CameraMode.SINGLE if cfg.sfm.shared_camera else pc.CameraMode.PER_IMAGE
+    # COLMAP's extractor takes a mode, not our groups: one camera where every image is in one group,
+    # else one per image (its own AUTO makes one per image where there is no EXIF focal length)
+    one = len(set(camera_groups(root, names, cfg.sfm.camera_mode).values())) == 1
+    mode = pc.CameraMode.SINGLE if one else pc.CameraMode.PER_IMAGE
     pc.extract_features(str(db), str(root), image_names=names, camera_mode=mode, extraction_options=opts,
                         device=pc.Device.cpu)
 

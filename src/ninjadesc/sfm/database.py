@@ -35,13 +35,13 @@ def write_database(path: str | Path, sizes: dict[str, tuple[int, int]], keypoint
                    matches: dict[tuple[str, str], np.ndarray] | None = None,
                    cameras: dict[str, tuple[str, list[float]]] | None = None,
                    shapes: dict[str, np.ndarray] | None = None, *, overwrite: bool = False,
-                   shared_camera: bool = False) -> dict[str, int]:
+                   camera_groups: dict[str, tuple] | None = None) -> dict[str, int]:
     """A new COLMAP database at ``path``: a camera, rig and frame per image, keypoints ``(N, 2)``
     in original pixels with centres at integers (stored in COLMAP's convention,
     :mod:`ninjadesc.features.colmap`), and raw matches ``(K, 2)`` per image pair. ``cameras`` gives
-    ``(model, params)`` per image (default: :func:`default_camera`); with ``shared_camera``, images
-    of one size without a given camera share one camera (and rig), as COLMAP's ``camera_mode``
-    SINGLE does. ``shapes`` gives the keypoints' affine frames ``(N, 2, 2)`` (kornia's convention)
+    ``(model, params)`` per image (default: :func:`default_camera`); images without a given camera
+    that have one key in ``camera_groups`` (images of one size) share one camera and rig, as
+    COLMAP's camera modes do. ``shapes`` gives the keypoints' affine frames ``(N, 2, 2)`` (kornia's convention)
     per image; images without them are stored as positions only.
 
     An existing file is refused unless ``overwrite`` (callers pass it only for a database they
@@ -54,11 +54,13 @@ def write_database(path: str | Path, sizes: dict[str, tuple[int, int]], keypoint
     if path.exists():
         path.unlink()
     ids: dict[str, int] = {}
-    shared: dict[tuple[int, int], int] = {}  # (w, h) → camera id (= rig id)
+    shared: dict[tuple, int] = {}  # camera group → camera id (= rig id)
     with pc.Database.open(str(path)) as db:
         for name, (w, h) in sizes.items():
             given = (cameras or {}).get(name)
-            rig_id = shared.get((int(w), int(h))) if shared_camera and given is None else None
+            group = (camera_groups or {}).get(name) if given is None else None
+            group = None if group is None else (int(w), int(h), *group)  # one camera is one size
+            rig_id = shared.get(group) if group is not None else None
             if rig_id is None:
                 model, params = given or default_camera(w, h)
                 cam = pc.Camera(model=model, width=int(w), height=int(h), params=params)
@@ -70,8 +72,8 @@ def write_database(path: str | Path, sizes: dict[str, tuple[int, int]], keypoint
                 if rig_id != cam.camera_id:  # localize relies on trivial ids
                     raise NinjaError(f"{path}: COLMAP gave rig {rig_id} to camera {cam.camera_id}; "
                                      "write into a new database")
-                if shared_camera and given is None:
-                    shared[(int(w), int(h))] = rig_id
+                if group is not None:
+                    shared[group] = rig_id
             image = pc.Image(name=name, camera_id=rig_id)
             image.image_id = db.write_image(image)
             frame = pc.Frame()

@@ -45,6 +45,31 @@ def scene_images(folder: str | Path) -> tuple[Path, list[str]]:
     return root, names
 
 
+CAMERA_MODES = ("auto", "single", "per-image")
+
+
+def camera_groups(root: Path, names: list[str], mode: str) -> dict[str, tuple]:
+    """``{name: key}``: images with one key share one camera (``sfm.camera_mode``). ``auto`` keys
+    on the size and the EXIF camera (make, model, focal length; absent tags count as equal),
+    ``single`` on the size only, ``per-image`` on the name."""
+    from PIL import Image
+
+    if mode not in CAMERA_MODES:
+        raise NinjaError(f"sfm.camera_mode must be one of {', '.join(CAMERA_MODES)}, got {mode!r}")
+    keys = {}
+    for n in names:
+        if mode == "per-image":
+            keys[n] = (n,)
+            continue
+        with Image.open(root / n) as im:  # the header only
+            exif = im.getexif()
+            key: tuple = im.size
+            if mode == "auto":
+                key += (exif.get(271), exif.get(272), exif.get_ifd(0x8769).get(37386))  # make, model, focal
+        keys[n] = key
+    return keys
+
+
 def sfm_config(cfg: Config) -> Config:
     """The whole-image extraction settings with the SfM working size and keypoint budget."""
     # max_side 0: native resolution (resize_max_side never upsamples)

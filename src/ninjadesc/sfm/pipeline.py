@@ -80,13 +80,15 @@ class SceneDatabase:
 
 def build_database(out: Path, feats: dict[str, ImageFeatures], pairs: list[tuple[str, str]], cfg: Config,
                    cameras: dict[str, tuple[str, list[float]]] | None = None,
-                   shapes: dict[str, np.ndarray] | None = None) -> SceneDatabase:
+                   shapes: dict[str, np.ndarray] | None = None,
+                   camera_groups: dict[str, tuple] | None = None) -> SceneDatabase:
     """Match the pairs, write ``out/database.db`` (the images of ``feats``, replacing the run's own
-    database; see :func:`check_output_folder`) and ``out/pairs.txt``, and verify them."""
+    database; see :func:`check_output_folder`; cameras shared by ``camera_groups``) and
+    ``out/pairs.txt``, and verify them."""
     matches = match_scene(feats, pairs, cfg)
     db = out / "database.db"
     ids = write_database(db, {n: f.image_size for n, f in feats.items()}, {n: f.keypoints for n, f in feats.items()},
-                         matches, cameras, shapes, overwrite=True, shared_camera=cfg.sfm.shared_camera)
+                         matches, cameras, shapes, overwrite=True, camera_groups=camera_groups)
     write_pairs_file(out / "pairs.txt", list(matches))
     verified = verify(db, out / "pairs.txt", cfg.runtime.seed, verification_options(cfg)) if matches else 0
     return SceneDatabase(ids, matches, verified)

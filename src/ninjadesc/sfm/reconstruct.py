@@ -20,7 +20,7 @@ from ninjadesc.config import Config
 from ninjadesc.evaluation.spec import resolve
 from ninjadesc.sfm import colmap_sift
 from ninjadesc.sfm.database import require_pycolmap
-from ninjadesc.sfm.features import extract_scene, scene_images
+from ninjadesc.sfm.features import camera_groups, extract_scene, scene_images
 from ninjadesc.sfm.gt import GtCamera, pose_summary, read_gt, rotation_error_deg
 from ninjadesc.sfm.matching import exhaustive_pairs, read_pairs
 from ninjadesc.sfm.pipeline import build_database, check_output_folder, match_scene  # noqa: F401 (match_scene: callers)
@@ -103,6 +103,7 @@ def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir:
     out = Path(out)
     check_output_folder(out)
     root, names = scene_images(images)
+    groups = camera_groups(root, names, cfg.sfm.camera_mode)  # before the work: a bad mode is refused
     gt = read_gt(gt_dir, names, root) if gt_dir is not None else None
     pairs = read_pairs(pairs_file, names) if pairs_file else exhaustive_pairs(names)
     out.mkdir(parents=True, exist_ok=True)
@@ -115,7 +116,7 @@ def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir:
         counts = {**front, "mean_matches": None}
     else:
         feats, frames = scene_features(spec, weights, root, names, cfg, out)
-        sdb = build_database(out, feats, pairs, cfg, shapes=frames)
+        sdb = build_database(out, feats, pairs, cfg, shapes=frames, camera_groups=groups)
         verified = sdb.verified
         counts = {"matched_pairs": len(sdb.matches), "verified_pairs": verified,
                   "mean_keypoints": float(np.mean([len(f.keypoints) for f in feats.values()])),
