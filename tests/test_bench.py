@@ -462,6 +462,13 @@ def test_bench_checks_every_input_before_the_first_cell(photo_sets, sequences, t
         (["--faces", str(photo_sets["train"])], "appear in both the train and test sets"),
         (["--sfm", str(scene)], "localisation needs ground truth for every image"),
     ]
+    sized = tmp_path / "sized"  # ground truth for every image, one of them for another image size
+    shutil.copytree(scene, sized)
+    for i, name in enumerate(("chelsea.png", "rocket.png")):
+        w, h = Image.open(sized / "images" / name).size
+        (sized / "gt_cameras" / f"{name}.camera").write_text(f"100 0 {w / 2}\n0 100 {h / 2}\n0 0 1\n0 0 0\n1 0 0\n"
+                                                             f"0 1 0\n0 0 1\n{i} 0 0\n{w + i} {h}\n")
+    cases.append((["--sfm", str(sized)], "rocket.png.camera is for"))
     for extra, message in cases:
         r = CliRunner().invoke(cli, [*args, *extra])
         assert r.exit_code == 2 and message in r.output, (extra, r.output)

@@ -41,7 +41,7 @@ def sfm_scenes(folder: str | Path) -> list[Path]:
 
 def check_scene(cfg: Config, scene: Path) -> None:
     """What ``sfm`` and ``localize`` need of a scene: pycolmap, two images or more and, where it has
-    ``gt_cameras/``, ground truth for every image and a query split that leaves a map."""
+    ``gt_cameras/``, ground truth of the images' size for every image and a query split that leaves a map."""
     from ninjadesc.sfm.database import require_pycolmap
     from ninjadesc.sfm.features import scene_images
     from ninjadesc.sfm.gt import read_gt
@@ -49,10 +49,10 @@ def check_scene(cfg: Config, scene: Path) -> None:
 
     require_pycolmap()
     try:
-        _, names = scene_images(scene)
+        root, names = scene_images(scene)
         gt_dir = scene / "gt_cameras"
         if gt_dir.is_dir():
-            gt = read_gt(gt_dir, names)
+            gt = read_gt(gt_dir, names, root)  # with the image root: ground truth of another image size is refused
             missing = [n for n in names if n not in gt]
             if missing:
                 raise NinjaError(f"localisation needs ground truth for every image; {gt_dir} has none for "
