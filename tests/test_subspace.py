@@ -115,3 +115,6 @@ def test_utility_matches_lifted_sift_subspace_to_subspace(photo_sets, sequences,
                             str(photo_sets["val"]), "--test-images", str(photo_sets["test"]), "--descriptor",
                             "subspace:sift", "--out", str(tmp_path / "a")])
     assert r.exit_code == 2 and "not implemented yet" in r.output, r.output
+    r = runner.invoke(cli, ["sfm", "--preset", "tiny", "--images", str(photo_sets["test"]), "--descriptor",
+                            "subspace:sift", "--out", str(tmp_path / "sfm")])
+    assert r.exit_code == 2 and "not implemented yet" in r.output, r.output

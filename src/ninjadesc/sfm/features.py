@@ -86,6 +86,9 @@ def extract_scene(d: Descriptor, root: Path, names: list[str], cfg: Config, out:
     positions only, so its images get no frames (never made-up ones)."""
     if d.kind in ("kponly", "mean-image"):
         raise NinjaError(f"{d.spec} has no descriptors to match; SfM needs raw:NAME, a run folder or file:PATH")
+    if d.kind == "subspace":  # lifted subspaces need the subspace matcher, which SfM does not have yet
+        raise NinjaError(f"{d.spec}: SfM with lifted subspaces is not implemented yet; `ninjadesc utility` "
+                         f"measures its matching")
     wcfg = sfm_config(cfg)
     feats: dict[str, ImageFeatures] = {}
     for name in progress(names, desc=f"features {d.label}", unit="img"):
