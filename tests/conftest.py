@@ -106,3 +106,24 @@ def tiny_cfg():
     from ninjadesc.config import get_preset
 
     return get_preset("tiny")
+
+
+def write_run(folder: Path, net=None, cfg=None, base_key: str | None = None) -> Path:
+    """A run folder in the format training writes (config.yaml + ninjanet.safetensors), without the
+    training: ``net`` (default: a fresh seeded NinjaNet of ``cfg``, default the tiny preset) trained
+    on ``base_key`` (default: the config's base)."""
+    from ninjadesc.config import get_preset
+    from ninjadesc.engine import save_weights
+    from ninjadesc.features.descriptors import build_base
+    from ninjadesc.models.ninjanet import NinjaNet
+
+    cfg = cfg or get_preset("tiny")
+    folder.mkdir(parents=True, exist_ok=True)
+    cfg.save(folder / "config.yaml")
+    if net is None:
+        torch.manual_seed(0)
+        net = NinjaNet.from_conf(cfg.ninja)
+    save_weights(folder / "ninjanet.safetensors", {"ninjanet": net},
+                 {"base": base_key or build_base(cfg.base).key, "preset": cfg.preset})
+    return folder
+

@@ -5,6 +5,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from conftest import write_run
+
 from ninjadesc.cli import cli
 
 
@@ -13,16 +15,12 @@ def test_export_needs_no_base_weights(tmp_path):
     onnx = pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
     from ninjadesc.config import get_preset
-    from ninjadesc.engine import save_weights
     from ninjadesc.models.ninjanet import NinjaNet
 
-    run = tmp_path / "run"
-    run.mkdir()
     cfg = get_preset("tiny").with_overrides({"base": "hardtfeat", "base_weights": str(tmp_path / "gone" / "HardTFeat.pth")})
-    cfg.save(run / "config.yaml")
     torch.manual_seed(0)
     net = NinjaNet.from_conf(cfg.ninja).eval()
-    save_weights(run / "ninjanet.safetensors", {"ninjanet": net}, {"base": "hardtfeat@0123abcd", "preset": "tiny"})
+    run = write_run(tmp_path / "run", net, cfg, "hardtfeat@0123abcd")
     out = tmp_path / "m.onnx"
     r = CliRunner().invoke(cli, ["export", "--run", str(run), "--out", str(out)])
     assert r.exit_code == 0, r.output

@@ -10,6 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from click.testing import CliRunner
+from conftest import write_run
 
 from ninjadesc.cli import cli
 from ninjadesc.features.featurefile import ImageFeatures, read_features, write_features
@@ -39,17 +40,7 @@ def unit(n: int, dim: int = 128, seed: int = 1) -> torch.Tensor:
 @pytest.fixture
 def run_folder(tmp_path):
     """A run folder in the real format: config.yaml and ninjanet.safetensors of a SIFT NinjaNet."""
-    from ninjadesc.config import get_preset
-    from ninjadesc.engine import save_weights
-    from ninjadesc.features.descriptors import build_base
-
-    run = tmp_path / "run"
-    run.mkdir()
-    cfg = get_preset("tiny")
-    cfg.save(run / "config.yaml")
-    save_weights(run / "ninjanet.safetensors", {"ninjanet": trained_like(3)},
-                 {"base": build_base(cfg.base).key})
-    return run
+    return write_run(tmp_path / "run", trained_like(3))
 
 
 @pytest.mark.parametrize("kw", [{}, {"residual": True}, {"n_blocks": 2, "hidden": 64},
@@ -95,18 +86,12 @@ def test_bf16_path_is_close_and_unit():
 def cpu_residual_run(tmp_path):
     """A run folder of the ``cpu`` preset's NinjaNet: residual, its gate trained away from 0."""
     from ninjadesc.config import get_preset
-    from ninjadesc.engine import save_weights
-    from ninjadesc.features.descriptors import build_base
 
-    run = tmp_path / "cpu_run"
-    run.mkdir()
     cfg = get_preset("cpu")
     assert cfg.ninja.residual
-    cfg.save(run / "config.yaml")
     c = cfg.ninja
-    save_weights(run / "ninjanet.safetensors", {"ninjanet": trained_like(5, dim=c.dim, hidden=c.hidden,
-                                                                         n_blocks=c.n_blocks, residual=True)},
-                 {"base": build_base(cfg.base).key})
+    run = write_run(tmp_path / "cpu_run", trained_like(5, dim=c.dim, hidden=c.hidden, n_blocks=c.n_blocks,
+                                                         residual=True), cfg)
     return run
 
 

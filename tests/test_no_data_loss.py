@@ -2,8 +2,8 @@
 retrained over: each case refuses in one line (exit 2) and leaves the file as it was."""
 
 import pytest
-import torch
 from click.testing import CliRunner
+from conftest import write_run
 
 from ninjadesc.cli import cli
 
@@ -11,18 +11,7 @@ from ninjadesc.cli import cli
 @pytest.fixture
 def handmade_run(tmp_path):
     """A run folder as training writes it (config + NinjaNet weights), without the training."""
-    from ninjadesc.config import get_preset
-    from ninjadesc.engine import save_weights
-    from ninjadesc.features.descriptors import build_base
-    from ninjadesc.models.ninjanet import NinjaNet
-
-    run = tmp_path / "run"
-    run.mkdir()
-    cfg = get_preset("tiny")
-    cfg.save(run / "config.yaml")
-    torch.manual_seed(0)
-    save_weights(run / "ninjanet.safetensors", {"ninjanet": NinjaNet.from_conf(cfg.ninja)}, {"base": build_base("sift").key})
-    return run
+    return write_run(tmp_path / "run")
 
 
 def _refused(r, what="exists"):
