@@ -23,11 +23,14 @@ pycolmap = pytest.importorskip("pycolmap")
 @pytest.fixture(scope="module")
 def small_scene(tmp_path_factory):
     """Five Strecha fountain images (1536×1024) with their ground-truth cameras."""
-    src = shared_path("data", "sfm", "strecha_fountain-P11")
-    root = tmp_path_factory.mktemp("fountain")
+    return _scene_copy(tmp_path_factory.mktemp("fountain"), shared_path("data", "sfm", "strecha_fountain-P11"), 5)
+
+
+def _scene_copy(root, src, n):
+    """The first ``n`` images of a Strecha scene with their ``.camera`` files, as ``root/images`` and ``root/gt``."""
     (root / "images").mkdir()
     (root / "gt").mkdir()
-    for i in range(5):
+    for i in range(n):
         name = f"{i:04d}.jpg"
         shutil.copy(src / "images" / name, root / "images" / name)
         shutil.copy(src / "gt_cameras" / f"{name}.camera", root / "gt" / f"{name}.camera")
@@ -174,15 +177,8 @@ def test_sfm_registers_a_real_scene_and_matches_ground_truth(small_scene, tmp_pa
 def query_scene(tmp_path_factory):
     """Seven fountain images and one of Herz-Jesu (``zz_other.jpg``, sorted last) with their ground
     truth: with every 2nd image a query, three fountain queries and one from another building."""
-    src = shared_path("data", "sfm", "strecha_fountain-P11")
     other = shared_path("data", "sfm", "strecha_herzjesu-P25")
-    root = tmp_path_factory.mktemp("queries")
-    (root / "images").mkdir()
-    (root / "gt").mkdir()
-    for i in range(7):
-        name = f"{i:04d}.jpg"
-        shutil.copy(src / "images" / name, root / "images" / name)
-        shutil.copy(src / "gt_cameras" / f"{name}.camera", root / "gt" / f"{name}.camera")
+    root = _scene_copy(tmp_path_factory.mktemp("queries"), shared_path("data", "sfm", "strecha_fountain-P11"), 7)
     shutil.copy(other / "images" / "0000.jpg", root / "images" / "zz_other.jpg")
     shutil.copy(other / "gt_cameras" / "0000.jpg.camera", root / "gt" / "zz_other.jpg.camera")
     return root

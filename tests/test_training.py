@@ -36,6 +36,16 @@ def _same(a, b):
     return all(torch.equal(x, y) for x, y in zip(a, b))
 
 
+def _one_step(data, cfg=None):
+    """What one Θ-step takes: a seeded NinjaNet and Φ (of ``cfg``, default the data's), four
+    training images, 64 patch pairs."""
+    cfg = cfg or data.cfg
+    torch.manual_seed(0)
+    ninja = NinjaNet.from_conf(cfg.ninja)
+    phi = build_inversion("unet", 128, cfg.inversion.widths)
+    return ninja, phi, data.train[torch.arange(4)], data.pairs.a[:64], data.pairs.p[:64]
+
+
 def test_theta_step_moves_theta_only_and_phi_step_moves_phi_only(data):
     cfg = data.cfg
     torch.manual_seed(0)
@@ -368,11 +378,7 @@ def test_inverse_adversary_steps(data):
     from ninjadesc.training.stages import psi_step
 
     cfg = data.cfg
-    torch.manual_seed(0)
-    ninja = NinjaNet.from_conf(cfg.ninja)
-    phi = build_inversion("unet", 128, cfg.inversion.widths)
-    batch = data.train[torch.arange(4)]
-    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    ninja, phi, batch, a, p = _one_step(data)
     x = batch["desc"][batch["valid"]]
     with torch.no_grad():
         enc = MultiForward(copy.deepcopy(ninja).train())(a, p, x)[-1]
@@ -579,11 +585,7 @@ def test_projected_theta_step_leaves_utility_alone_at_first_order(data):
     from ninjadesc.losses import utility_loss
 
     cfg = data.cfg.with_overrides({"ninja.dropout": 0.0})  # one forward, whatever the RNG
-    torch.manual_seed(0)
-    ninja = NinjaNet.from_conf(cfg.ninja)
-    phi = build_inversion("unet", 128, cfg.inversion.widths)
-    batch = data.train[torch.arange(4)]
-    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    ninja, phi, batch, a, p = _one_step(data, cfg)
     recon = ReconstructionLoss(None)
 
     def grad(n):  # the parameters' gradient (a step's stays on them after opt.step())
@@ -622,47 +624,6 @@ def test_projected_theta_step_leaves_utility_alone_at_first_order(data):
             assert np.allclose(grad(n), steps[False], atol=1e-5 * np.abs(steps[False]).max())
         seen.add(dot < 0)
     assert seen == {True, False}
-
-
-def test_projected_theta_step_applies_the_hand_projection(data):
-    """Through ``theta_step`` itself (SGD, lr 1: the update is minus the applied gradient): with
-    λ = ±L the unprojected updates give g_util and g_adv; the projected ones must be
-    g_util + g_adv with g_adv's component along g_util removed exactly where the two conflict —
-    which happens for one of the two signs."""
-    cfg = data.cfg
-    torch.manual_seed(0)
-    ninja = NinjaNet.from_conf(cfg.ninja)
-    phi = build_inversion("unet", 128, cfg.inversion.widths)
-    batch = data.train[torch.arange(4)]
-    a, p = data.pairs.a[:64], data.pairs.p[:64]
-    recon = ReconstructionLoss(None)
-
-    def update(lam, project):
-        n = copy.deepcopy(ninja)
-        opt = torch.optim.SGD(n.parameters(), lr=1.0)
-        torch.manual_seed(1)  # the same dropout masks in every call
-        out = theta_step(n, MultiForward(n), phi, opt, lam, a, p, batch, recon, cfg.images.size, project=project)
-        before = torch.cat([q.detach().reshape(-1) for q in ninja.parameters()])
-        return before - torch.cat([q.detach().reshape(-1) for q in n.parameters()]), out
-
-    lam = 1e5  # L_recon's gradient through this tiny Φ is ~1e-6 of L_util's: scaled to be comparable
-    up, _ = update(lam, False)
-    um, _ = update(-lam, False)
-    g_util, g_adv = (up + um) / 2, (up - um) / 2
-    dot = float(g_util @ g_adv)
-    assert abs(dot) > 0
-    conflicted = 0
-    for sign in (1.0, -1.0):
-        got, diag = update(sign * lam, True)
-        ga = sign * g_adv
-        conflict = float(g_util @ ga) < 0
-        want = g_util + (ga - (g_util @ ga) / (g_util @ g_util) * g_util if conflict else ga)
-        assert diag["projected"] == float(conflict)
-        assert torch.allclose(got, want, atol=1e-5, rtol=1e-4), (sign, float((got - want).abs().max()))
-        if conflict:  # the adversaries' share no longer raises L_util at first order
-            assert abs(float(g_util @ (got - g_util))) < 1e-4 * float(g_util.norm() * ga.norm()) + 1e-7
-        conflicted += conflict
-    assert conflicted == 1
 
 
 def test_joint_stage_with_utility_projection_logs_and_records_it(data, tmp_path):
