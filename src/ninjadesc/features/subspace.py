@@ -130,12 +130,14 @@ def subspace_distances(a: torch.Tensor, b: torch.Tensor, chunk: int = 256) -> to
     cb, B = unpack(b.float())
     out = torch.empty(ca.shape[0], cb.shape[0])
     Acb = torch.einsum("nmd,jd->njm", A, cb) if ca.shape[0] else None
+    Bcb = torch.einsum("jkd,jd->jk", B, cb)  # (M, k)
+    cb2 = cb.square().sum(1)
     eye = torch.eye(B.shape[1], dtype=torch.float64)
     for i in range(0, ca.shape[0], chunk):
         sl = slice(i, i + chunk)
-        c2 = (cb.square().sum(1)[None] + ca[sl].square().sum(1)[:, None] - 2 * ca[sl] @ cb.t())  # (n, M)
+        c2 = cb2[None] + ca[sl].square().sum(1)[:, None] - 2 * ca[sl] @ cb.t()  # (n, M)
         u = Acb[sl] - torch.einsum("nmd,nd->nm", A[sl], ca[sl])[:, None]  # (n, M, m): A(c_b − c_a)
-        v = torch.einsum("jkd,jd->jk", B, cb)[None] - torch.einsum("jkd,nd->njk", B, ca[sl])  # (n, M, k)
+        v = Bcb[None] - torch.einsum("jkd,nd->njk", B, ca[sl])  # (n, M, k): B(c_b − c_a)
         G = torch.einsum("nmd,jkd->njmk", A[sl], B)  # (n, M, m, k)
         w = v - torch.einsum("njmk,njm->njk", G, u)
         # S is symmetric with eigenvalues in [0, 1]; a zero one (a direction shared by both
