@@ -1,6 +1,7 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from click.testing import CliRunner
@@ -126,17 +127,50 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
             assert {f: rows[k]["attacks"][n][f] for f in ("ssim", "psnr", "mae")} == \
                 {f: m[f] for f in ("ssim", "psnr", "mae")}, (k, n)
         worst = max(measured, key=lambda n: measured[n]["ssim"])
-        assert rows[k]["worst_case"] == {"ssim": measured[worst]["ssim"], "attack": worst}, k
+        wc = rows[k]["worst_case"]
+        assert (wc["attack"], wc["ssim"]) == (worst, measured[worst]["ssim"]), k
+        # gap closed, by hand from the cells' per-image SSIMs: against raw's attacker of the same seed
+        raw0 = json.loads((out / "sift" / "raw" / "attack" / "metrics.json").read_text())["per_image"]["ssim"]
+        floor = max(np.mean(json.loads((f / "metrics.json").read_text())["per_image"]["ssim"])
+                    for f in (out / "sift" / "kponly" / "attack", out / "mean-image" / "attack"))
+        for n, m in measured.items():
+            want = 100 * (np.mean(raw0) - np.mean(m["per_image"]["ssim"])) / (np.mean(raw0) - floor)
+            assert rows[k]["attacks"][n]["gap_closed"] == pytest.approx(want), (k, n)
+        assert wc["gap_closed"] == pytest.approx(min(a["gap_closed"] for a in rows[k]["attacks"].values())), k
+        if k == "lam_1":
+            assert wc["ci"][0] <= wc["gap_closed"] <= wc["ci"][1]
         assert rows[k]["ssim"] == measured["direct"]["ssim"]  # the row's own figure stays the direct attack's
     matrix_s = sum(a["wall_s"] for k in ("raw", "lam_1") for n, a in rows[k]["attacks"].items() if n != "direct")
     assert res["bases"]["sift"]["compute_s"] > matrix_s > 0  # the matrix's compute is counted
     long = json.loads((out / "sift" / "lam_1" / "attack_long" / "metrics.json").read_text())
     assert long["steps"] == 4 * res["config"]["attack"]["steps"]
     assert json.loads((out / "sift" / "lam_1" / "attack_adaptive" / "metrics.json").read_text())["mode"] == "adaptive"
+    # the report's first table is the headline: gap closed per attack and in the worst case
+    report = (out / "report.md").read_text()
+    assert report.index("## Headline") < report.index("## Privacy")
+    wc1 = rows["lam_1"]["worst_case"]
+    assert f"{wc1['gap_closed']:.0f} % [{wc1['ci'][0]:.0f}, {wc1['ci'][1]:.0f}] ({wc1['attack']})" in report
+    # a Markdown table written from results.json, and --check telling when it is out of date
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    shutil.copy(out / "results.json", docs / "bench.json")
+    md = docs / "page.md"
+    md.write_text("intro\n\n<!-- results-table: bench.json -->\ntyped by hand\n<!-- /results-table -->\n\nafter\n")
+    assert CliRunner().invoke(cli, ["tables", "--check", str(md)]).exit_code == 1
+    assert "typed by hand" in md.read_text()  # --check changes nothing
+    r = CliRunner().invoke(cli, ["tables", str(md)])
+    assert r.exit_code == 0, r.output
+    page = md.read_text()
+    assert page.startswith("intro\n") and page.endswith("<!-- /results-table -->\n\nafter\n")
+    assert "typed by hand" not in page
+    lam1 = rows["lam_1"]
+    assert f"| **{lam1['ssim']:.3f}** [{lam1['ssim_ci'][0]:.3f}, {lam1['ssim_ci'][1]:.3f}]" in page
+    assert f"| **{wc1['gap_closed']:.0f} %** [{wc1['ci'][0]:.0f}, {wc1['ci'][1]:.0f}] ({wc1['attack']})" in page
+    assert f"**{100 + lam1['mma@3_change_pct']:.1f} %**" in page
+    assert CliRunner().invoke(cli, ["tables", "--check", str(md)]).exit_code == 0
     assert set(res["faces"]) == {"original", "raw:sift", "sift lam_1", "kponly:sift", "mean-image"}
     assert res["faces"]["original"] == {"face_detect_rate": 1.0, "ssim": 1.0, "n_images": 2}
     # each row's figures are those of its own attacker (or the mean training photo) on the face photos
-    import numpy as np
     import torch
 
     from ninjadesc.data.images import image_set
@@ -221,7 +255,6 @@ def test_bench_jobs_side_by_side_give_the_same_numbers(photo_sets, sequences, tm
 def test_bench_training_seeds_add_cells_and_become_the_rows_mean(photo_sets, sequences, tmp_path):
     """--train-seeds trains every λ again under each further seed, in sibling cells; the λ rows are
     the means over the seeds with two-way intervals, and --jobs 2 computes the same cells."""
-    import numpy as np
 
     from ninjadesc.evaluation.stats import mean_ci
 
@@ -249,7 +282,9 @@ def test_bench_training_seeds_add_cells_and_become_the_rows_mean(photo_sets, seq
     row = res["bases"]["sift"]["rows"]["lam_2"]
     assert row["train_seeds"] == [0, 3] and row["ssim_per_train_seed"] == [att0["ssim"], att3["ssim"]]
     assert row["ssim"] == pytest.approx((att0["ssim"] + att3["ssim"]) / 2)
-    assert row["attacks"]["direct"]["ssim"] == row["ssim"]  # the worst case starts from the row's mean
+    # the attack matrix, worst case included, is the config training seed's: never the mean over
+    # training seeds set against single-seed attacks
+    assert row["attacks"]["direct"]["ssim"] == att0["ssim"] != row["ssim"]
     by_seed = np.array([att0["per_image"]["ssim"], att3["per_image"]["ssim"]])
     assert row["ssim_per_image"] == pytest.approx(by_seed.mean(0).tolist())
     assert row["ssim_ci"] == pytest.approx(mean_ci(by_seed))

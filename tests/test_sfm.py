@@ -269,13 +269,14 @@ def test_sfm_cli_with_a_ninjadesc_run(small_scene, tmp_path):
     save_weights(run / "ninjanet.safetensors", {"ninjanet": trained_like(5, residual=True)},
                  {"base": build_base("sift").key})
     r = CliRunner().invoke(cli, ["sfm", "--images", str(small_scene), "--descriptor", str(run), "--preset", "tiny",
-                                 "--set", "sfm.threads=1", "--out", str(tmp_path / "sfm")])
+                                 "--set", "sfm.threads=1", "--precision", "fp32", "--out", str(tmp_path / "sfm")])
     assert r.exit_code == 0, r.output
     assert "images registered" in r.output
     feats, attrs = read_features(tmp_path / "sfm" / "features.h5")
     assert attrs["descriptor"] == str(run)
     m = json.loads((tmp_path / "sfm" / "metrics.json").read_text())
     assert m["descriptor"] == str(run) and m["matched_pairs"] > 0 and m["registered_images"] >= 3
+    assert m["precision"] == "fp32"  # --precision reaches NinjaNet's encoder
     # the stored descriptors are NinjaNet's output, not SIFT: re-encoding changes them
     _, _, net = load_run(run)
     d = torch.from_numpy(feats["0000.jpg"].descriptors)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from ninjadesc.bench import lambda_curve
-from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean
+from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean, worst_case_privacy
 
 
 def _numpy_bootstrap(raw, desc, floors, n=4000, seed=1):
@@ -144,3 +144,48 @@ def test_two_way_differences_stay_paired_by_training_seed():
     assert d["ci"][0] < -0.02 < d["ci"][1] and d["ci"][1] < 0  # the shared seed levels cancel
     with pytest.raises(ValueError, match="same number"):
         paired_diff(a, b[:2])
+
+
+def test_worst_case_is_the_attack_closing_least_and_its_interval_resamples_the_choice():
+    rng = np.random.default_rng(3)
+    n = 120
+    raw = 0.47 + 0.1 * rng.standard_normal(n)
+    kp, mean_img = 0.25 + 0.05 * rng.standard_normal(n), 0.22 + 0.05 * rng.standard_normal(n)
+    # two attacks of nearly equal strength, each the stronger on half the photos: on a resample
+    # either may be the most revealing, so the worst case's interval sits below both of theirs
+    half = np.arange(n) < n // 2
+    direct = raw - 0.10 + 0.15 * np.where(half, 1, -1) + 0.01 * rng.standard_normal(n)
+    inverse = raw - 0.10 - 0.15 * np.where(half, 1, -1) + 0.01 * rng.standard_normal(n) + 0.002
+    out = worst_case_privacy(raw, {"direct": direct, "inverse-mlp": inverse}, [kp, mean_img])
+    floor = max(kp.mean(), mean_img.mean())
+    gaps = {k: (raw.mean() - a.mean()) / (raw.mean() - floor) for k, a in (("direct", direct), ("inverse-mlp", inverse))}
+    worst = min(gaps, key=gaps.get)
+    assert out["worst_case"]["attack"] == worst == "inverse-mlp"
+    assert out["worst_case"]["gap_closed"] == pytest.approx(gaps[worst])
+    assert out["worst_case"]["ssim"] == pytest.approx(inverse.mean())
+    for k, a in (("direct", direct), ("inverse-mlp", inverse)):  # each attack: paired_privacy's figures
+        assert out["attacks"][k]["gap_closed"] == pytest.approx(gaps[k])
+        assert out["attacks"][k]["ci"] == paired_privacy(raw, a, [kp, mean_img])["gap_closed"]["ci"]
+    # an independent resampling of min over attacks
+    idx = np.random.default_rng(1).integers(0, n, (4000, n))
+    r = raw[idx].mean(1)
+    fl = np.max([kp[idx].mean(1), mean_img[idx].mean(1)], axis=0)
+    least = np.min([(r - a[idx].mean(1)) / (r - fl) for a in (direct, inverse)], axis=0)
+    assert out["worst_case"]["ci"] == pytest.approx(list(np.percentile(least, [2.5, 97.5])), abs=0.01)
+    lone = out["attacks"]["inverse-mlp"]["ci"]
+    assert out["worst_case"]["ci"][0] < lone[0] - 0.01 and out["worst_case"]["ci"][1] < lone[1]
+
+
+def test_worst_case_of_one_attack_is_that_attack_and_bad_shapes_are_refused():
+    rng = np.random.default_rng(0)
+    raw = 0.5 + 0.1 * rng.random(30)
+    desc = raw - 0.1
+    out = worst_case_privacy(raw, {"direct": desc}, [raw - 0.3])
+    assert out["worst_case"]["gap_closed"] == pytest.approx(1 / 3)
+    assert out["worst_case"]["ci"] == pytest.approx(paired_privacy(raw, desc, [raw - 0.3])["gap_closed"]["ci"])
+    with pytest.raises(ValueError, match="same images"):
+        worst_case_privacy(raw, {"direct": desc[:-1]}, [raw - 0.3])
+    with pytest.raises(ValueError, match="at least one attack"):
+        worst_case_privacy(raw, {}, [raw - 0.3])
+    # raw at the floor: the gap is undefined, not a number
+    assert worst_case_privacy(raw, {"direct": desc}, [raw + 0.1])["worst_case"]["gap_closed"] is None

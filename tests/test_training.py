@@ -470,6 +470,39 @@ def test_joint_stage_with_inverse_adversary_logs_checkpoints_and_resumes(data, t
                     recon=data.recon)
 
 
+def test_probe_logs_a_fresh_inverse_beside_psi_and_leaves_training_alone(data, tmp_path):
+    """``joint_stage.probe_every``: every N epochs a fresh learned inverse, fitted as the inverse-mlp
+    attack fits it, is scored on validation beside Ψ; the run's weights are those without the probe."""
+    from ninjadesc.models.inverse import inverse_error, train_inverse_mlp
+
+    cfg = data.cfg.with_overrides({"joint_stage.epochs": 2, "joint_stage.steps_per_epoch": 2,
+                                   "joint_stage.inverse_ratio": 1.0, "attack.inverse_mlp_steps": 20})
+
+    def run(c, folder):
+        torch.manual_seed(0)
+        ninja = NinjaNet.from_conf(c.ninja)
+        phi = build_inversion("unet", 128, c.inversion.widths)
+        r = stage_joint(ninja, phi, 1.0, data.pairs, data.val_pairs, data.train, data.val, c, folder, DistInfo(),
+                        recon=data.recon)
+        return r, ninja
+
+    off, n_off = run(cfg, tmp_path / "off")
+    on, n_on = run(cfg.with_overrides({"joint_stage.probe_every": 1}), tmp_path / "on")
+    assert _same(_params(n_off), _params(n_on))
+    assert all("val_probe_inverse" not in r for r in off["history"])
+    probes = [r["val_probe_inverse"] for r in on["history"]]
+    assert len(probes) == 2 and all(0 < v < 4 for v in probes)
+    # the last epoch's probe, recomputed by hand with the attack's own regressor on the final Θ
+    n_on.eval()
+    x, xv = data.train.desc[data.train.valid], data.val.desc[data.val.valid]
+    with torch.no_grad():
+        enc, enc_v = n_on.encode(x), n_on.encode(xv)
+    fresh = train_inverse_mlp(enc, x, 20, cfg.runtime.seed)
+    with torch.no_grad():
+        want = float(inverse_error(fresh(enc_v), xv))
+    assert probes[-1] == pytest.approx(want, rel=1e-5)
+
+
 def test_inverse_ratio_is_relative_to_lambda(data, tmp_path, monkeypatch):
     """μ scales with λ: the Θ-step weighs Ψ's error by λ·μ, and λ = 0 trains no Ψ at all (no fit, no Ψ
     in the checkpoint or the logs), so λ stays the one privacy knob."""

@@ -412,6 +412,22 @@ def attack_report(folders, out) -> None:
     click.echo(report([Path(f) for f in folders], Path(out)), nl=False)
 
 
+@cli.command(epilog=example('ninjadesc tables README.md docs/results.md', 'ninjadesc tables --check README.md'), short_help='Write marked Markdown tables from results files.')
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False, exists=True))
+@click.option("--check", is_flag=True, help="change nothing; exit 1 if a table differs from its results file")
+def tables(files, check) -> None:
+    """Rewrite every `<!-- results-table: PATH -->` block of FILES from the results.json it names."""
+    from ninjadesc.report.tables import update
+
+    stale = []
+    for f in files:
+        changed = update(f, check=check)
+        stale += [f"{f}: {src}" for src in changed]
+        click.echo(f"{f}: " + (", ".join(changed) + (" out of date" if check else " rewritten") if changed else "up to date"))
+    if check and stale:
+        raise SystemExit(1)
+
+
 @cli.command("hpatches-generate", epilog=example('ninjadesc hpatches-generate --sequences data/sequences --out hpatches/'), short_help='Write HPatches patch stacks from sequences.')
 @click.option("--sequences", required=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences (image folders with H_1_k homographies)")
@@ -471,9 +487,10 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
 @click.option("--sfm", "sfm_dir", default=None, type=click.Path(file_okay=False),
               help="SfM scenes (a scene, or a folder of them; gt_cameras/ adds localisation): SfM and localisation "
                    "rows for raw and every λ")
-@click.option("--attacks", default="direct", show_default=True,
-              help="attack matrix: direct,long,adaptive,inverse-mlp,nn,uresnet (long = 4× the steps); the worst case "
-                   "per λ goes into the results")
+@click.option("--attacks", default=None,
+              help="attack matrix: direct,long,adaptive,inverse-mlp,nn,uresnet (long = 4× the steps); a row's "
+                   "privacy is the worst case over them  [default: attack.matrix; cpu and paper: direct,inverse-mlp; "
+                   "tiny: direct]")
 @click.option("--faces", "faces_dir", default=None, type=click.Path(file_okay=False),
               help="face photos: every row's attacker scored on them, with face-detection rates and faces.png")
 @click.option("--jobs", default=1, show_default=True, type=click.IntRange(min=1),
@@ -499,7 +516,7 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
     base_list = [b.strip() for b in bases.split(",") if b.strip()]
     d = _dist_device(cfg)
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
-              skip_bad_images, _seed_list("--seeds", seeds), sfm_dir, [a.strip() for a in attacks.split(",") if a.strip()],
+              skip_bad_images, _seed_list("--seeds", seeds), sfm_dir, (None if attacks is None else [a.strip() for a in attacks.split(",") if a.strip()]),
               _image_set(faces_dir) if faces_dir else None, jobs, _seed_list("--train-seeds", train_seeds))
     b.run()
     if d.is_main:
@@ -521,12 +538,13 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
               help="image-pair list (name1 name2 per line; default: every pair)")
 @click.option("--out", required=True, type=click.Path(file_okay=False),
               help="folder for the database, the model and metrics.json")
+@PRECISION_OPTION
 @config_options(set_example="sfm.max_keypoints=4000")
-def sfm(images, descriptor, weights, gt_dir, pairs_file, out, cfg: Config) -> None:
+def sfm(images, descriptor, weights, gt_dir, pairs_file, out, precision, cfg: Config) -> None:
     """Structure from Motion with any descriptor (COLMAP's incremental mapper through pycolmap)."""
     from ninjadesc.sfm.reconstruct import format_table, run_sfm
 
-    click.echo(format_table(run_sfm(cfg, images, descriptor, out, gt_dir, pairs_file, weights)), nl=False)
+    click.echo(format_table(run_sfm(cfg, images, descriptor, out, gt_dir, pairs_file, weights, precision)), nl=False)
 
 
 @cli.command(epilog=example('ninjadesc localize --images scenes/fountain --gt scenes/fountain/gt_cameras --descriptor runs/sift_l10 --out loc/l10'), short_help='Visual localisation against a ground-truth map.')
@@ -538,12 +556,14 @@ def sfm(images, descriptor, weights, gt_dir, pairs_file, out, cfg: Config) -> No
 @click.option("--query-every", type=int, default=None, help="every K-th image is a query (default: sfm.query_every)")
 @click.option("--out", required=True, type=click.Path(file_okay=False),
               help="folder for the map, the query poses and metrics.json")
+@PRECISION_OPTION
 @config_options(set_example="sfm.ratio=0.8")
-def localize(images, gt_dir, descriptor, weights, query_every, out, cfg: Config) -> None:
+def localize(images, gt_dir, descriptor, weights, query_every, out, precision, cfg: Config) -> None:
     """Visual localisation: a map triangulated from ground-truth poses, queries by 2D–3D matching."""
     from ninjadesc.sfm.localize import format_table, run_localize
 
-    click.echo(format_table(run_localize(cfg, images, gt_dir, descriptor, out, query_every, weights)), nl=False)
+    click.echo(format_table(run_localize(cfg, images, gt_dir, descriptor, out, query_every, weights, precision)),
+               nl=False)
 
 
 @cli.command("export-colmap", epilog=example('ninjadesc export-colmap --features ninjadesc.h5 --database scene.db'), short_help='Write a feature file into a new COLMAP database.')

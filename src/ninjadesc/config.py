@@ -162,6 +162,10 @@ class JointStageConf:
     # (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP): L_util − λ·(L_recon + μ·L_inv).
     # Relative to λ, so λ stays the one privacy knob; 0: no Ψ
     inverse_ratio: float = 0.0
+    # every this many epochs a probe: a fresh learned inverse (the inverse-mlp attack's regressor
+    # and budget) fitted from scratch to the current Θ; its validation error is logged beside Ψ's
+    # (`probe_inverse` against `inverse`), to tell whether the co-trained Ψ keeps up (0: off)
+    probe_every: int = 0
     # project the adversaries' part of Θ's gradient off the direction that raises L_util whenever
     # the two conflict (their dot product is negative), so that at first order the privacy push
     # never costs matching and λ scales only the part of it that does not; off: the plain sum
@@ -469,6 +473,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "attack.val_every": 3,
         "attack.n_figure": 3,
         "attack.inverse_mlp_steps": 20,
+        "attack.matrix": ["direct"],
         "attack.oracle_k": [1, 4],
         "eval.hp_patches_per_seq": 40,
         "eval.retrieval_distractors": 200,

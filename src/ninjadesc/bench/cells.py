@@ -158,7 +158,7 @@ class Cells:
         self.did_work = False
         self.sfm_scenes = sfm_scenes(sfm_dir) if sfm_dir is not None else []
         self.face_images = faces
-        self.attack_names = list(dict.fromkeys(["direct", *(attacks or [])]))
+        self.attack_names = list(dict.fromkeys(["direct", *(cfg.attack.matrix if attacks is None else attacks)]))
         unknown = [a for a in self.attack_names if a not in ATTACKS]
         if unknown:
             raise NinjaError(f"unknown attack {unknown[0]!r}; choose from {', '.join(ATTACKS)}")

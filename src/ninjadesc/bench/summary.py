@@ -14,7 +14,7 @@ import numpy as np
 
 from ninjadesc.bench.cells import attack_folder, lam_name, record_floor
 from ninjadesc.evaluation.attack import load_attack
-from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean
+from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean, worst_case_privacy
 from ninjadesc.utils import NinjaError, environment, read_json
 
 if TYPE_CHECKING:
@@ -182,15 +182,35 @@ def train_seed_row(att: dict[str, Any], util: dict[str, Any], runs: list[dict[st
     return row
 
 
-def matrix_row(direct: dict[str, Any], matrix: dict[str, dict[str, Any]] | None) -> dict[str, Any]:
-    """``attacks``: ``{name: {ssim, psnr, mae, wall_s}}`` (direct: its :func:`attack_row`, the mean
-    over its seeds) and ``worst_case``: the attack with the highest SSIM (the most revealing)."""
-    attacks = {"direct": {k: direct[k] for k in ("ssim", "psnr", "mae", "wall_s")}}
-    for name, m in (matrix or {}).items():
+def matrix_row(direct: dict[str, Any], matrix: dict[str, dict[str, Any]] | None, raw: dict[str, Any],
+               floors: list[list[float]], seed: int = 0) -> dict[str, Any]:
+    """A row's attacks side by side, every one at the config's attacker seed: ``direct`` (that
+    seed's fresh attacker, ``direct``'s metrics) and each attack of the matrix (``matrix``, by name),
+    each paired per photo against ``raw`` (raw's direct attacker of the same seed) and the ``floors``
+    (per-image SSIMs of keypoints only and the mean image at that seed).
+
+    ``attacks``: ``{name: {ssim, psnr, mae, wall_s, gap_closed, ci}}``; ``worst_case``: ``{attack,
+    ssim, ssim_ci, gap_closed, ci}``, the attack leaving the least of the gap closed, with the
+    interval of :func:`~ninjadesc.evaluation.stats.worst_case_privacy`. Gap closed and its intervals
+    are in %; the row's own ``ssim`` and ``gap_closed_pct`` stay the direct attack's over all seeds."""
+    cells = {"direct": direct, **(matrix or {})}
+    priv = worst_case_privacy(raw["per_image"]["ssim"], {n: m["per_image"]["ssim"] for n, m in cells.items()},
+                              floors, seed)
+
+    def pct(v):
+        return None if v is None else (100.0 * v if not isinstance(v, list) else [100.0 * x for x in v])
+
+    attacks = {}
+    for name, m in cells.items():
+        p = priv["attacks"][name]
         attacks[name] = {"ssim": m["ssim"], "psnr": m["psnr"], "mae": m["mae"], "wall_s": m.get("wall_s"),
-                         "steps": m.get("steps"), "arch": m.get("arch")}
-    worst = max(attacks, key=lambda n: attacks[n]["ssim"])
-    return {"attacks": attacks, "worst_case": {"ssim": attacks[worst]["ssim"], "attack": worst}}
+                         "steps": m.get("steps"), "arch": m.get("arch"),
+                         "gap_closed": pct(p["gap_closed"]), "ci": pct(p["ci"])}
+    w = priv["worst_case"]
+    worst = {"attack": w["attack"], "ssim": w["ssim"],
+             "ssim_ci": mean_ci(cells[w["attack"]]["per_image"]["ssim"], seed),
+             "gap_closed": pct(w["gap_closed"]), "ci": pct(w["ci"])}
+    return {"attacks": attacks, "worst_case": worst}
 
 
 def _per_image(row: dict[str, Any]) -> list:
@@ -226,15 +246,20 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
     for base, b in per_base.items():
         raw_u = b["raw"]["utility"]
         raw_att = attack_row(b["raw"]["attack"])
-        rows = {"raw": {**raw_att, **utility_row(raw_u, None), **matrix_row(raw_att, b["raw"].get("matrix"))},
+        seed = bench.cfg.runtime.seed
+        # the matrix at the config's attacker seed: raw's and the floors' attackers of that seed
+        raw0 = b["raw"]["attack"][0]
+        floors0 = [b["kponly"]["attack"][0]["per_image"]["ssim"], b["mean-image"]["attack"][0]["per_image"]["ssim"]]
+        rows = {"raw": {**raw_att, **utility_row(raw_u, None),
+                        **matrix_row(raw0, b["raw"].get("matrix"), raw0, floors0, seed)},
                 "kponly": attack_row(b["kponly"]["attack"]), "mean-image": attack_row(b["mean-image"]["attack"])}
         for lam, r in b["lams"].items():
             att, util = attack_row(r["attack"]), utility_row(r["utility"], raw_u)
             seeds_row = (train_seed_row(att, util, r["train_seed_runs"], raw_u, bench.train_seeds)
                          if r.get("train_seed_runs") else {})
-            # direct: the row's figures (the mean over training seeds); the matrix: the config seed's
+            # the row's own figures: the mean over training seeds; the matrix: the config training seed's
             rows[lam_name(lam)] = {"lambda": lam, **att, **util, **seeds_row,
-                                   **matrix_row({**att, **seeds_row}, r.get("matrix")),
+                                   **matrix_row(r["attack"][0], r.get("matrix"), raw0, floors0, seed),
                                    "train_wall_s": r["train"].get("wall_s"),
                                    "adversary_val_ssim": _selected(r["train"]["stages"]["stage3_joint"]).get(
                                        "val_adversary_ssim"),

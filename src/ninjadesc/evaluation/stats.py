@@ -152,6 +152,51 @@ def paired_privacy(raw: Sequence[float], desc: Sequence[float], floors: Sequence
     return out
 
 
+def worst_case_privacy(raw: Sequence[float], attacks: dict[str, Sequence[float]],
+                       floors: Sequence[Sequence[float]], seed: int = 0) -> dict[str, Any]:
+    """A row's privacy over several attacks: each attack's ``gap_closed`` and the worst case's.
+
+    raw: per-image SSIM ``(n,)`` of raw's attacker; attacks: ``{name: (n,)}``, each of one attacker
+    of the same seed as raw's (DESIGN: each attack against raw's attacker of the same seed; never a
+    seed-averaged attack beside single-seed ones); floors as in :func:`paired_privacy`.
+
+    Returns ``{"attacks": {name: {"ssim", "gap_closed", "ci"}}, "worst_case": {"attack", "ssim",
+    "gap_closed", "ci"}}`` (gap closed as a fraction; None where raw is not above the floor). The
+    worst case is the attack that leaves the smallest share of the gap closed (the highest mean
+    SSIM; the first listed on a tie). Its interval resamples that choice too: every resample takes
+    the minimum over the attacks, so picking the strongest attack on these photos does not make the
+    worst case look better than it is.
+    """
+    if not attacks:
+        raise ValueError("worst_case_privacy needs at least one attack")
+    r = np.asarray(raw, np.float64)
+    fl = [np.asarray(f, np.float64) for f in floors]
+    names = list(attacks)
+    xs = [np.asarray(attacks[n], np.float64) for n in names]
+    if not fl:
+        raise ValueError("worst_case_privacy needs at least one floor (keypoints-only or mean-image per-image SSIMs)")
+    if r.ndim != 1 or any(a.shape != r.shape for a in (*fl, *xs)):
+        raise ValueError("raw, attack and floor SSIMs must be per-image lists (n,) of the same images")
+    per = {n: paired_privacy(r, x, fl, seed)["gap_closed"] for n, x in zip(names, xs)}
+    out = {"attacks": {n: {"ssim": float(x.mean()), "gap_closed": per[n]["mean"], "ci": per[n]["ci"]}
+                       for n, x in zip(names, xs)}}
+    worst = max(names, key=lambda n: out["attacks"][n]["ssim"])  # max keeps the first of equals
+    nf = len(fl)
+
+    def least_gap(r_, *rest, axis=-1):
+        f_, a_ = rest[:nf], rest[nf:]
+        floor = np.max(np.stack([np.mean(f, axis=axis) for f in f_]), axis=0)
+        den = np.mean(r_, axis=axis) - floor
+        best = np.max(np.stack([np.mean(a, axis=axis) for a in a_]), axis=0)  # the most revealing attack
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(den > 0, (np.mean(r_, axis=axis) - best) / den, np.nan)
+
+    g = per[worst]["mean"]
+    out["worst_case"] = {"attack": worst, "ssim": out["attacks"][worst]["ssim"], "gap_closed": g,
+                         "ci": None if g is None else _ci((r, *fl, *xs), least_gap, seed)}
+    return out
+
+
 def paired_diff(a: Sequence[float], b: Sequence[float], seed: int = 0) -> dict[str, Any]:
     """Mean over images of ``b − a`` and its paired 95 % CI: a, b are per-image values ``(n,)`` of
     the same images (e.g. two λs' SSIMs; negative = b is lower), either optionally ``(S, n)`` with

@@ -26,15 +26,53 @@ def _ci(v: list[float] | None, fmt: str = "{:.3f}") -> str:
     return "–" if not v else "[" + ", ".join(fmt.format(x) for x in v) + "]"
 
 
-def _yerr(rows: list[dict[str, Any]]) -> list[list[float]]:
-    """matplotlib's (below, above) error bars from each row's ``ssim_ci`` (none without an interval)."""
-    cis = [x.get("ssim_ci") or [x["ssim"], x["ssim"]] for x in rows]
-    return [[x["ssim"] - c[0] for x, c in zip(rows, cis)], [c[1] - x["ssim"] for x, c in zip(rows, cis)]]
-
-
 def _lam_keys(rows: dict[str, Any]) -> list[str]:
     """A base's λ rows (``lam_<λ>``), by λ."""
     return sorted((k for k in rows if k.startswith("lam_")), key=lambda k: rows[k]["lambda"])
+
+
+HEADLINE_ATTACKS = ("direct", "inverse-mlp", "adaptive")  # always a column of the headline table
+
+
+HEADLINE_NOTE = (
+    "Gap closed = (raw SSIM − row SSIM) / (raw SSIM − floor SSIM): 0 % leaks as much as raw, 100 % no more "
+    "than keypoint positions alone. direct: a fresh attacker trained from scratch (the mean over the attacker "
+    "seeds, interval over photos and training seeds); every other attack at the config's attacker seed, paired "
+    "per photo with raw's attacker of that seed; worst case: the attack leaving the least of the gap closed, its "
+    "interval resampling that choice (95 % paired bootstrap over the test photos). not run: add it to --attacks.")
+
+
+def _gap(v: float | None, ci: list[float] | None) -> str:
+    return "–" if v is None else f"{v:.0f} % {_ci(ci, '{:.0f}')}"
+
+
+def headline_table(results: dict[str, Any]) -> list[list[str]]:
+    """The report's first table: per row the share of the raw→floor gap closed against each attack
+    (direct over every attacker seed; the others at the config's seed), the worst case over the
+    attacks run, MMA@3 as % of raw and FPR95."""
+    names = [*HEADLINE_ATTACKS, *(n for n in results.get("attacks") or [] if n not in HEADLINE_ATTACKS)]
+    head = ["base", "descriptor", *(f"gap closed: {n}" for n in names), "gap closed: worst case",
+            "MMA@3 % of raw", "FPR95 %"]
+    rows = [head]
+    for base, b in results["bases"].items():
+        r = b["rows"]
+        for k in ["raw", *_lam_keys(r)]:
+            x = r[k]
+            att, wc = x.get("attacks") or {}, x.get("worst_case") or {}
+            if k == "raw":
+                cells = ["0 % (reference)"] + ["–"] * (len(names) - 1)
+                worst = f"{_f(wc.get('ssim'))} SSIM ({wc.get('attack', 'direct')})"
+                mma = "100.0"
+            else:
+                cells = [_gap(x.get("gap_closed_pct"), x.get("gap_closed_ci_pct")) if n == "direct" else
+                         _gap(att[n]["gap_closed"], att[n]["ci"]) if n in att else "not run" for n in names]
+                worst = (f"{_gap(wc['gap_closed'], wc['ci'])} ({wc['attack']})" if wc.get("gap_closed") is not None
+                         else "–")
+                mma = _f(100.0 + x["mma@3_change_pct"] if x.get("mma@3_change_pct") is not None else None, "{:.1f}")
+            label = f"raw {base}" if k == "raw" else f"NinjaDesc λ={x['lambda']:g}"
+            rows.append([base, label, *cells, worst, mma,
+                         _f(100 * x["fpr95"] if x.get("fpr95") is not None else None, "{:.2f}")])
+    return rows
 
 
 def privacy_table(results: dict[str, Any]) -> list[list[str]]:
@@ -157,9 +195,27 @@ def markdown_table(rows: list[list[str]]) -> str:
     return "\n".join(out) + "\n"
 
 
+def _privacy_points(x: dict[str, Any], matrix: bool) -> tuple[float, list[float] | None]:
+    """A row's plotted privacy: the worst case over the attacks (with its interval) where a matrix ran,
+    else the direct attack's."""
+    if matrix and x.get("worst_case"):
+        return x["worst_case"]["ssim"], x["worst_case"].get("ssim_ci")
+    return x["ssim"], x.get("ssim_ci")
+
+
+def _errorbar(ax, xs, pts: list[tuple[float, list[float] | None]], **kw) -> None:
+    ys = [y for y, _ in pts]
+    cis = [c or [y, y] for y, c in pts]
+    ax.errorbar(xs, ys, yerr=[[y - c[0] for y, c in zip(ys, cis)], [c[1] - y for y, c in zip(ys, cis)]], **kw)
+
+
 def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
     """Left: the frontier — attacker SSIM (95 % CI) against whole-image MMA@3 relative to raw, with
-    the descriptor-free floor. Right: SSIM against λ (symmetric-log axis, so λ = 0 shows)."""
+    the descriptor-free floor; with an attack matrix the solid line is the worst case over the
+    attacks (what a user gets) and the dashed one the direct attack. Right: the same against λ
+    (symmetric-log axis, so λ = 0 shows)."""
+    matrix = len(results.get("attacks") or []) > 1
+    what = "worst case of the attacks" if matrix else "direct attack"
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(9.6, 3.8))
     for i, (base, b) in enumerate(results["bases"].items()):
         color = f"C{i}"
@@ -169,28 +225,24 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
         pts = [("raw", raw, 100.0)] + [(f"λ={lam:g}", x, 100.0 + (x.get("mma@3_change_pct") or 0.0))
                                         for lam, x in lams if x.get("mma@3_change_pct") is not None]
         xs = [p[2] for p in pts]
-        ys = [p[1]["ssim"] for p in pts]
-        err = _yerr([p[1] for p in pts])
-        ax.errorbar(xs, ys, yerr=err, fmt="-o", ms=4, color=color, capsize=2, label=base)
-        if len(results.get("attacks") or []) > 1:
-            wys = [p[1]["worst_case"]["ssim"] for p in pts]
-            ax.plot(xs, wys, "--^", ms=4, color=color, alpha=0.8, label=f"{base}, worst case of the attacks")
-        for (name, _, _), x, y in zip(pts, xs, ys):
+        main = [_privacy_points(p[1], matrix) for p in pts]
+        _errorbar(ax, xs, main, fmt="-o", ms=4, color=color, capsize=2, label=f"{base}, {what}")
+        if matrix:
+            ax.plot(xs, [p[1]["ssim"] for p in pts], "--", ms=4, color=color, alpha=0.6, label=f"{base}, direct")
+        for (name, _, _), x, (y, _) in zip(pts, xs, main):
             ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7, color=color)
         for a in (ax, bx):
             a.axhline(b["floor_ssim"], color=color, ls="--", lw=1, alpha=0.7)
         ax.annotate(f"floor ({b['floor_from']})", (ax.get_xlim()[0], b["floor_ssim"]), fontsize=6, color=color,
                     xytext=(2, 2), textcoords="offset points")
         lx = [lam for lam, _ in lams]
-        ly = [x["ssim"] for _, x in lams]
-        lerr = _yerr([x for _, x in lams])
-        bx.errorbar(lx, ly, yerr=lerr, fmt="-o", ms=4, color=color, capsize=2, label=base)
-        if len(results.get("attacks") or []) > 1:
-            bx.plot(lx, [x["worst_case"]["ssim"] for _, x in lams], "--^", ms=4, color=color, alpha=0.8,
-                    label=f"{base}, worst case")
-        bx.axhline(raw["ssim"], color=color, ls=":", lw=1, alpha=0.7)
+        _errorbar(bx, lx, [_privacy_points(x, matrix) for _, x in lams], fmt="-o", ms=4, color=color, capsize=2,
+                  label=f"{base}, {what}")
+        if matrix:
+            bx.plot(lx, [x["ssim"] for _, x in lams], "--", ms=4, color=color, alpha=0.6, label=f"{base}, direct")
+        bx.axhline(_privacy_points(raw, matrix)[0], color=color, ls=":", lw=1, alpha=0.7)
     ax.set_xlabel("utility: whole-image MMA@3, % of raw")
-    ax.set_ylabel("privacy: attacker SSIM ↓ (95 % CI)")
+    ax.set_ylabel(f"privacy: SSIM of the {what} ↓ (95 % CI)", fontsize=8)
     ax.set_title("privacy–utility frontier", fontsize=9)
     bx.set_xscale("symlog", linthresh=0.1)
     bx.set_xlim(left=-0.02)  # λ ≥ 0: symlog autoscale would add empty negative decades; a margin keeps λ = 0 whole
@@ -199,7 +251,7 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
     bx.set_title("SSIM against λ (dotted: raw, dashed: floor)", fontsize=9)
     for a in (ax, bx):
         a.grid(alpha=0.3)
-        a.legend(fontsize=8)
+        a.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -254,17 +306,19 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
                    f"attack matrix (beside the direct mean), SfM, faces and reconstructions are training seed "
                    f"{ts[0]}'s.")
     head = head + " " + budget
-    pt, ut, st = privacy_table(results), utility_table(results), sfm_table(results)
+    ht, pt, ut, st = headline_table(results), privacy_table(results), utility_table(results), sfm_table(results)
     wt, ft = worst_case_table(results), faces_table(results)
     floors = "; ".join(f"{b}: {x['floor_ssim']:.3f} ({x['floor_from']})" for b, x in results["bases"].items())
     curve = lambda_curve_text(results)
     md = [
         "# NinjaDesc benchmark", "", head, "", f"Command: `{results['command']}`", "",
+        "## Headline: the share of the raw→floor gap closed, per attack and in the worst case", "",
+        markdown_table(ht), HEADLINE_NOTE, "",
         "## Privacy (fresh attacker trained from scratch on each descriptor; test photos)", "",
         markdown_table(pt), f"Descriptor-free floor SSIM (the better of keypoints-only and the mean image): {floors}.", "",
         *([curve, ""] if curve else []),
         *(["## Worst case over the attacks", "", markdown_table(wt),
-           "direct: a fresh attacker (mean over its seeds); long: the same at 4× the steps; uresnet: a UResNet "
+           "Every attack at the config's attacker seed. direct: a fresh attacker; long: the same at 4× the steps; uresnet: a UResNet "
            "attacker; adaptive: fine-tuned from the run's co-trained adversary; inverse-mlp / nn: the base "
            "descriptors recovered (a learned inverse / the nearest database entry), then inverted by the raw "
            "attacker. n/a: the attack needs a NinjaDesc run.", ""] if wt else []),
@@ -293,7 +347,8 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
              "th{background:#f3f3f3}img{max-width:100%}pre{background:#f7f7f7;padding:1em;font-size:11px}")
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>NinjaDesc benchmark</title><style>{style}</style>"
             f"</head><body><h1>NinjaDesc benchmark</h1><p>{html.escape(head)}</p><p>Command: <code>"
-            f"{html.escape(results['command'])}</code></p><h2>Privacy</h2>{_html_table(pt)}<p>Descriptor-free floor SSIM: "
+            f"{html.escape(results['command'])}</code></p><h2>Headline</h2>{_html_table(ht)}<p>"
+            f"{html.escape(HEADLINE_NOTE)}</p><h2>Privacy</h2>{_html_table(pt)}<p>Descriptor-free floor SSIM: "
             f"{html.escape(floors)}</p>" + (f"<p>{html.escape(curve)}</p>" if curve else "")
             + (f"<h2>Worst case over the attacks</h2>{_html_table(wt)}" if wt else "")
             + (f"<h2>Faces</h2>{_html_table(ft)}{embed_png(out / 'faces.png')}" if ft else "")

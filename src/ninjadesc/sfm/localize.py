@@ -108,7 +108,8 @@ def localize_query(feat, cam, map_desc: np.ndarray, map_xyz: np.ndarray, map_poi
 
 
 def run_localize(cfg: Config, images: str | Path, gt_dir: str | Path, spec: str, out: str | Path,
-                 query_every: int | None = None, weights: str | Path | None = None) -> dict[str, Any]:
+                 query_every: int | None = None, weights: str | Path | None = None,
+                 precision: str | None = None) -> dict[str, Any]:
     pc = require_pycolmap()
     t0 = time.perf_counter()
     out = Path(out)
@@ -124,7 +125,7 @@ def run_localize(cfg: Config, images: str | Path, gt_dir: str | Path, spec: str,
         raise NinjaError(f"localize matches 2D–3D with our matcher; use --descriptor {COLMAP_SIFT} "
                          "for COLMAP's features")
     out.mkdir(parents=True, exist_ok=True)
-    feats, frames = scene_features(spec, weights, root, names, cfg, out)
+    feats, frames = scene_features(spec, weights, root, names, cfg, out, precision)
     sdb = build_database(out, {n: feats[n] for n in mapping}, exhaustive_pairs(mapping), cfg,
                          {n: pinhole(gt[n].K) for n in mapping}, {n: frames[n] for n in mapping if n in frames})
     rec = triangulate_map(out / "database.db", root, out / "map", sdb.ids, feats, gt, cfg)
@@ -144,7 +145,7 @@ def run_localize(cfg: Config, images: str | Path, gt_dir: str | Path, spec: str,
             r.update({"position_error_m": None, "rotation_error_deg": None})
             errors[q] = None
         per_query[q] = r
-    metrics = {"descriptor": spec, "images": str(images), "image_root": str(root.resolve()),  # a colmap: pair source
+    metrics = {"descriptor": spec, "precision": precision, "images": str(images), "image_root": str(root.resolve()),  # a colmap: pair source
                "n_images": len(names), "n_mapping": len(mapping),
                "n_queries": len(queries), "n_localized": sum(r["localized"] for r in per_query.values()),
                **pose_summary(errors),

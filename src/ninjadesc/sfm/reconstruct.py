@@ -82,22 +82,25 @@ def align_and_score(rec, gt: dict[str, GtCamera], cfg: Config) -> dict[str, Any]
     return res
 
 
-def scene_features(spec: str, weights: str | Path | None, root: Path, names: list[str], cfg: Config, out: Path
-                   ) -> tuple[dict, dict[str, np.ndarray]]:
+def scene_features(spec: str, weights: str | Path | None, root: Path, names: list[str], cfg: Config, out: Path,
+                   precision: str | None = None) -> tuple[dict, dict[str, np.ndarray]]:
     """Features of every image by ``spec`` (``colmap-sift`` or any descriptor spec) written to
-    ``out/features.h5``, and their keypoint frames ``(N, 2, 2)`` where they have real ones."""
+    ``out/features.h5``, and their keypoint frames ``(N, 2, 2)`` where they have real ones.
+    ``precision``: a run's NinjaNet arithmetic (:func:`~ninjadesc.evaluation.spec.resolve`)."""
     if spec == colmap_sift.COLMAP_SIFT:
         return colmap_sift.colmap_features(out / colmap_sift.FEATURE_DB, root, names, cfg, out / "features.h5")
-    d = resolve(spec, weights)
+    d = resolve(spec, weights, "cpu", precision)
     frames: dict[str, np.ndarray] = {}
     feats = extract_scene(d, root, names, cfg, out / "features.h5", frames)
     return feats, frames
 
 
 def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir: str | Path | None = None,
-            pairs_file: str | Path | None = None, weights: str | Path | None = None) -> dict[str, Any]:
+            pairs_file: str | Path | None = None, weights: str | Path | None = None,
+            precision: str | None = None) -> dict[str, Any]:
     """SfM of a scene with ``spec`` (a descriptor spec, ``colmap-sift`` or the ``colmap``
-    reference); writes the output folder (module docstring) and returns its metrics."""
+    reference); writes the output folder (module docstring) and returns its metrics. ``precision``:
+    a run's NinjaNet arithmetic (None: eager fp32, the reference)."""
     pc = require_pycolmap()
     t0 = time.perf_counter()
     out = Path(out)
@@ -115,7 +118,7 @@ def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir:
         verified = front["verified_pairs"]
         counts = {**front, "mean_matches": None}
     else:
-        feats, frames = scene_features(spec, weights, root, names, cfg, out)
+        feats, frames = scene_features(spec, weights, root, names, cfg, out, precision)
         sdb = build_database(out, feats, pairs, cfg, shapes=frames, camera_groups=groups)
         verified = sdb.verified
         counts = {"matched_pairs": len(sdb.matches), "verified_pairs": verified,
@@ -126,8 +129,8 @@ def run_sfm(cfg: Config, images: str | Path, spec: str, out: str | Path, gt_dir:
     sparse.mkdir(exist_ok=True)
     models = pc.incremental_mapping(str(db), str(root), str(sparse), mapper_options(cfg)) if verified else {}
     metrics: dict[str, Any] = {
-        "descriptor": spec, "images": str(images), "image_root": str(root.resolve()), "n_images": len(names),
-        "pairs": len(pairs), **counts, "n_models": len(models), "sfm": dataclasses.asdict(cfg.sfm),
+        "descriptor": spec, "precision": precision, "images": str(images), "image_root": str(root.resolve()),
+        "n_images": len(names), "pairs": len(pairs), **counts, "n_models": len(models), "sfm": dataclasses.asdict(cfg.sfm),
         "preset": cfg.preset, "seed": cfg.runtime.seed, "protocol": PROTOCOL_VERSION,
     }
     if models:

@@ -331,6 +331,23 @@ def phi_step(ninja: NinjaNet, phi: nn.Module, phi_fwd: nn.Module, opt: torch.opt
     return float(r.detach())
 
 
+def probe_inverse(ninja: NinjaNet, train, enc_val: torch.Tensor, base_val: torch.Tensor, cfg: Config) -> float:
+    """The validation error (:func:`inverse_error`) of a fresh learned inverse fitted from scratch to
+    the current Θ on every training keypoint, as the ``inverse-mlp`` attack fits it (same regressor,
+    steps and seed): the attack Ψ has to keep up with. ``enc_val``, ``base_val``: ``(N, dim)``
+    NinjaDescs and base descriptors of the validation keypoints. Leaves every random stream alone."""
+    x = train.desc[train.valid]
+    dev = enc_val.device
+    with torch.no_grad():
+        enc = ninja.encode(x.to(dev))
+    # validation runs under no_grad; the probe's own fit needs gradients
+    with torch.random.fork_rng(devices=[]), torch.enable_grad():
+        torch.manual_seed(cfg.runtime.seed)  # as train_inverse_mlp seeds the attack's regressor
+        fresh = fit_inverse(InverseMLP(enc.shape[1]).to(dev), enc, x, cfg.attack.inverse_mlp_steps, cfg.runtime.seed)
+    with torch.no_grad():
+        return float(inverse_error(fresh(enc_val), base_val))
+
+
 def psi_step(ninja: NinjaNet, psi: nn.Module, opt: torch.optim.Optimizer, batch: dict[str, torch.Tensor]) -> float:
     """(iii) One Ψ-step: minimise ``L_inv(batch; Θ′, Ψ)`` with Θ′ (eval mode) detached."""
     enc = encode_valid(ninja, batch)
@@ -486,10 +503,12 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         r = batched_recon(recon, pred, val.images, cfg.attack.batch, dev, amp)
         u = validate_util(ninja, val_pairs, jc.patch_batch, terms)
         out = {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
+        enc = enc_val.desc[enc_val.valid].to(dev)  # Θ′ on val's keypoints, as Φ saw them above
         if psi is not None:
-            enc = enc_val.desc[enc_val.valid].to(dev)  # Θ′ on val's keypoints, as Φ saw them above
             out["inverse"] = float(inverse_error(psi(enc), val.desc[val.valid].to(dev)))
             out["objective"] -= mu * out["inverse"]
+        if jc.probe_every and (epoch + 1) % jc.probe_every == 0:
+            out["probe_inverse"] = probe_inverse(ninja, train, enc, val.desc[val.valid].to(dev), cfg)
         return out
 
     if jc.select not in ("last", "fpr95"):

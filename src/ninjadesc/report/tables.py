@@ -1,0 +1,118 @@
+"""Tables in Markdown files written from a bench's ``results.json``, never typed.
+
+A Markdown file marks each generated table with a pair of comments naming its source, relative to
+the Markdown file::
+
+    <!-- results-table: results/cpu-sift.json -->
+    ... (written by `ninjadesc tables FILE.md`) ...
+    <!-- /results-table -->
+
+:func:`update` rewrites what lies between them; ``check=True`` only reports the blocks that differ
+from their source (the test that keeps the README honest).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+from ninjadesc.utils import NinjaError, atomic_write_text, read_json
+
+BLOCK = re.compile(r"(<!-- results-table: (?P<src>[^>]+?) -->\n)(?P<body>.*?)(<!-- /results-table -->)", re.S)
+
+
+def _pct(v: float | None, fmt: str = "{:.0f}") -> str:
+    return "–" if v is None else fmt.format(v)
+
+
+def _ci(v: list[float] | None, fmt: str) -> str:
+    return "" if not v else " [" + ", ".join(fmt.format(x) for x in v) + "]"
+
+
+def results_table(results: dict[str, Any], base: str | None = None) -> str:
+    """The README's results table of one base (the first by default): raw, the default λ and the
+    floor — attacker SSIM [95 % CI], the share of the raw→floor gap closed against the direct attack
+    and in the worst case over the attacks, MMA@3 as % of raw and FPR95 — then one paragraph stating
+    the budget, the seeds and what the intervals are."""
+    bases = results["bases"]
+    base = base or next(iter(bases))
+    if base not in bases:
+        raise NinjaError(f"results hold no base {base!r}; they have {', '.join(bases)}")
+    b = bases[base]
+    rows = b["rows"]
+    lam = results["headline_lambda"]
+    key = f"lam_{lam:g}"
+    if key not in rows:
+        raise NinjaError(f"results hold no row for the default λ = {lam:g} (joint_stage.lam); rerun the bench "
+                         f"with it in --lams")
+    raw, ninja, floor = rows["raw"], rows[key], rows[b["floor_from"]]
+    attacks = results.get("attacks") or ["direct"]
+    wc = ninja.get("worst_case") or {}
+    worst_name = f"worst case ({', '.join(attacks)})" if len(attacks) > 1 else "worst case (direct only)"
+    floor_name = {"kponly": "keypoint positions only", "mean-image": "the mean training image"}[b["floor_from"]]
+    name = base.upper() if base == "sift" else base
+    worst_attack = f" ({wc['attack']})" if wc.get("attack") else ""
+    raw_mma = raw.get("mma@3")
+    lines = [f"| descriptor | attacker SSIM ↓ | gap closed, direct attack | gap closed, {worst_name} | "
+             "MMA@3, % of raw | FPR95 % |", "|---|---|---|---|---|---|",
+             f"| raw {name} | {raw['ssim']:.3f}{_ci(raw.get('ssim_ci'), '{:.3f}')} | 0 % | 0 % | 100 %"
+             f"{'' if raw_mma is None else f' ({100 * raw_mma:.1f})'} | {_pct(_x100(raw.get('fpr95')), '{:.1f}')} |",
+             f"| **NinjaDesc, the default (λ = {lam:g})** | **{ninja['ssim']:.3f}**{_ci(ninja.get('ssim_ci'), '{:.3f}')} "
+             f"| **{_pct(ninja.get('gap_closed_pct'))} %**{_ci(ninja.get('gap_closed_ci_pct'), '{:.0f}')} "
+             f"| **{_pct(wc.get('gap_closed'))} %**{_ci(wc.get('ci'), '{:.0f}')}"
+             f"{worst_attack} "
+             f"| **{_pct(_share(ninja), '{:.1f}')} %** | {_pct(_x100(ninja.get('fpr95')), '{:.1f}')} |",
+             f"| the floor: {floor_name} | {floor['ssim']:.3f}{_ci(floor.get('ssim_ci'), '{:.3f}')} | 100 % | 100 % "
+             "| – | – |"]
+    a = results["config"]["attack"]
+    im = results["images"]
+    seeds, train_seeds = results.get("attack_seeds") or [results["seed"]], results.get("train_seeds") or [results["seed"]]
+    note = (f"Fresh {a['arch']} attackers trained from scratch for {a['steps']:,} steps on the {im['train']} "
+            f"training photos, selected on the {im['val']} validation photos, scored on the {im['test']} test "
+            f"photos at {results['config']['images']['size']} px (`{results['preset']}` preset). Raw, the floor and "
+            f"the default have {len(seeds)} attacker seed{'s' if len(seeds) > 1 else ''}"
+            + (f", the default {len(train_seeds)} training seeds" if len(train_seeds) > 1 else ", one training seed")
+            + ". Intervals: 95 % paired bootstrap over the test photos"
+            + (" and training seeds" if len(train_seeds) > 1 else "")
+            + "; the worst case is each attack at attacker seed "
+            f"{results['seed']} against raw's attacker of that seed, its interval resampling which attack is worst. "
+            f"MMA@3 and FPR95 on `{results['sequences']}`.")
+    return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def _x100(v: float | None) -> float | None:
+    return None if v is None else 100.0 * v
+
+
+def _share(row: dict[str, Any]) -> float | None:
+    """MMA@3 as % of raw's."""
+    c = row.get("mma@3_change_pct")
+    return None if c is None else 100.0 + c
+
+
+def update(md: str | Path, check: bool = False) -> list[str]:
+    """Rewrite every ``results-table`` block of the Markdown file ``md`` from its source; returns
+    the sources of the blocks that changed (with ``check``, that would change; the file is left
+    alone). A file without blocks, or a block whose source is missing, is an error."""
+    md = Path(md)
+    text = md.read_text()
+    changed: list[str] = []
+
+    def fill(m: re.Match) -> str:
+        src = (md.parent / m["src"].strip()).resolve()
+        if not src.is_file():
+            raise NinjaError(f"{md}: its results table names {m['src'].strip()}, which does not exist (relative "
+                             f"to {md.parent}); run the bench and copy its results.json there, or fix the name")
+        body = results_table(read_json(src))
+        if body != m["body"]:
+            changed.append(m["src"].strip())
+        return m[1] + body + m[4]
+
+    new, n = BLOCK.subn(fill, text)
+    if not n:
+        raise NinjaError(f"{md} has no results-table block; mark one with <!-- results-table: PATH/results.json --> "
+                         f"and <!-- /results-table -->")
+    if changed and not check:
+        atomic_write_text(md, new)
+    return changed

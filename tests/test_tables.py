@@ -1,0 +1,16 @@
+import pytest
+
+from ninjadesc.report.tables import update
+from ninjadesc.utils import NinjaError
+
+
+def test_a_page_without_blocks_or_with_a_missing_source_is_refused_and_left_alone(tmp_path):
+    md = tmp_path / "page.md"
+    md.write_text("no generated table here\n")
+    with pytest.raises(NinjaError, match="no results-table block"):
+        update(md)
+    text = "<!-- results-table: gone/results.json -->\nold\n<!-- /results-table -->\n"
+    md.write_text(text)
+    with pytest.raises(NinjaError, match="gone/results.json, which does not exist"):
+        update(md)
+    assert md.read_text() == text
