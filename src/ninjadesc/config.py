@@ -243,6 +243,13 @@ class SubspaceConf:
     sub_databases: int = 16  # K clusters of the decoy database (the sub-* kinds)
     database: str | None = None  # folder of photos whose descriptors are the decoys (never the photos under test)
     database_per_image: int = 256  # descriptors sampled from each database photo
+    # `attack`: how the attacker turns each subspace back into one descriptor before inverting
+    # (features.subspace_attacks): nearest = the subspace's point nearest to the attacker's nearest
+    # real descriptor (Dusmanu et al.'s analysis); density = the densest of the projections of its
+    # recover_k nearest real descriptors (the default: a little closer to the truth than nearest on
+    # lifted RootSIFT). The attacker's real descriptors: the attack's train photos
+    recover: str = "density"  # density | nearest
+    recover_k: int = 16  # density: candidates (and kernel points) per subspace
 
 
 @dataclass

@@ -9,7 +9,11 @@ training stage 2.
 Modes (``--mode``):
 
 - ``direct``       a fresh attacker on the descriptors under test (any SPEC; ``kponly:NAME`` and
-  ``mean-image`` are the descriptor-free floor);
+  ``mean-image`` are the descriptor-free floor). For ``subspace:NAME`` the attacker first recovers
+  one descriptor per lifted subspace with the real descriptors of its training photos
+  (``subspace.recover``, :mod:`ninjadesc.features.subspace_attacks`), trains on the recovered maps
+  and is scored on the test photos' recovered maps; ``recovered_cosine`` (mean cosine of recovered
+  to true descriptors over the test keypoints, and per image) goes in ``metrics.json``;
 - ``nn``           for a NinjaDesc run: replace each private NinjaDesc by the base descriptor of
   its nearest NinjaDesc in a database computed on the attacker's own photos, then invert with a
   raw-descriptor attacker;
@@ -254,10 +258,16 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
                          co_budget.arch, co_budget.widths, budget.widths)
             budget = co_budget
             meta["initialised_from"] = str(descriptor.run / "inversion.safetensors")
+        if descriptor.kind == "subspace":  # lift, then recover one descriptor per subspace (train photos' db)
+            meta.update(descriptor.prepare_recovery(cfg, train_images, test_images, cache_dir, skip_bad, dev))
         tr = descriptor.samples(train_images, cfg, flips, cache_dir, skip_bad, "train")
         va = descriptor.samples(val_images, cfg, False, cache_dir, skip_bad, "val")
         te = descriptor.samples(test_images, cfg, False, cache_dir, skip_bad, "test")
         prov = {**provenance(descriptor, cfg, train_images, val_images, budget), "mode": mode}
+        if descriptor.kind == "subspace":
+            prov["subspace"] = {k: meta[k] for k in ("lifting", "recovery", "recover_k")}
+            meta.update(recovered_cosine(te, Descriptor(f"raw:{descriptor.base.name}", "raw", base=descriptor.base)
+                                         .samples(test_images, cfg, False, cache_dir, skip_bad, "test")))
         phi, hist = train_inversion(tr, va, cfg, budget, out / "attacker", d, seed, "attack", resume, prov, phi=phi0)
         meta.update(history=hist["history"], best_step=min((hist["best_epoch"] + 1) * budget.val_every, budget.steps),
                     encoder_weights=hist["encoder_weights"], amp=hist["amp"], provenance=prov,
@@ -339,11 +349,25 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         "per_image": {"names": te.names, **per_image}, "wall_s": time.perf_counter() - t0,
         "floor_ssim": floor_ssim, "environment": environment(), **meta,
     }
+    if "recovered_cosine_per_image" in metrics:  # subspace: beside the image metrics of each test photo
+        metrics["per_image"]["recovered_cosine"] = metrics.pop("recovered_cosine_per_image")
     if d.is_main:
         _figure(out, te, columns, [batch_metrics(c[1], te.images) for c in columns],
                 cfg.attack.n_figure)
         write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def recovered_cosine(recovered: SampleSet, true: SampleSet) -> dict[str, Any]:
+    """How close a subspace attack's recovered descriptors are to the true base descriptors of the
+    same keypoints: the mean cosine over every test keypoint, and per image (None: no keypoint)."""
+    if recovered.names != true.names or not torch.equal(recovered.valid, true.valid):
+        raise NinjaError("recovered and true descriptors are not of the same keypoints")
+    cos = (recovered.desc * true.desc).sum(-1) * recovered.valid  # both unit: the cosine
+    n = recovered.valid.sum(1)
+    per = [float(c.sum() / k) if k else None for c, k in zip(cos, n)]
+    return {"recovered_cosine": float(cos.sum() / n.sum().clamp_min(1)),
+            "recovered_cosine_per_image": per}
 
 
 CONVERGED_GAIN = 0.005  # val SSIM gained over the last quarter of the steps below this: converged

@@ -11,7 +11,10 @@ SPEC forms:
 - ``mean-image``     no descriptors at all: the attack predicts the mean training image;
 - ``subspace:NAME``  the affine-subspace baseline: NAME's descriptors, each lifted to a subspace
   (``subspace.*`` settings; decoys from the photos of ``subspace.database``), matched subspace to
-  subspace (:mod:`ninjadesc.features.subspace`).
+  subspace (:mod:`ninjadesc.features.subspace`). An attack lifts each photo's descriptors as
+  matching does, recovers one descriptor per subspace with the attacker's real descriptors
+  (``subspace.recover``, :mod:`ninjadesc.features.subspace_attacks`; prepared by
+  :meth:`Descriptor.prepare_recovery`) and inverts the recovered maps.
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ class Descriptor:
     run: Path | None = None
     encoder: Any = None  # the encoder ``--precision`` chose (models.inference.build_encoder; None: eager fp32)
     database: list[torch.Tensor] | None = None  # subspace: the decoy sub-databases, built on first use
+    recovery: Any = None  # subspace attacks: the attacker's real descriptors (subspace_attacks.AttackerDatabase)
 
     @property
     def label(self) -> str:
@@ -94,13 +98,65 @@ class Descriptor:
             return samples_from_features(self.features, images, cfg)  # type: ignore[arg-type]
         if self.base is None:
             raise NinjaError(f"{self.spec} has no descriptors to build samples from")
-        if self.kind == "subspace":  # its base descriptors would be attacked instead, silently
-            raise NinjaError(f"{self.spec}: attacks on lifted subspaces (recovering a descriptor per subspace "
-                             f"first) are not implemented yet; attack raw:{self.base.name} for the leak it hides")
         s = prepare_samples(images, self.base, cfg, flips, cache_dir, skip_bad, desc)
+        if self.kind == "subspace":
+            s.desc = self._recovered(s, images, cfg, desc)
+            return s
         enc = self.encode(s.desc.view(-1, s.desc.shape[-1])).view_as(s.desc)
         s.desc = enc * s.valid[..., None]
         return s
+
+    def prepare_recovery(self, cfg: Config, train: ImageSet, test: ImageSet, cache_dir: str | Path | None = None,
+                         skip_bad: bool = False, device: torch.device | str = "cpu") -> dict[str, Any]:
+        """subspace: what :meth:`samples` needs to attack it: the lifting's decoy database (from
+        ``subspace.database``, refused if it holds a test photo) and the attacker's real
+        descriptors (the attack's ``train`` photos, refused likewise; on ``device``, where the
+        recovery's distances are computed). Returns what the attack records about them."""
+        from ninjadesc.data.images import image_set
+        from ninjadesc.features.subspace import build_database
+        from ninjadesc.features.subspace_attacks import RECOVERIES, attacker_database
+
+        if self.kind != "subspace" or self.base is None:
+            raise NinjaError(f"{self.spec} is not a lifted descriptor (subspace:NAME)")
+        sc = cfg.subspace
+        if sc.recover not in RECOVERIES:
+            raise NinjaError(f"unknown subspace.recover {sc.recover!r}; choose one of {', '.join(RECOVERIES)}")
+        under_test = set(test.by_content())
+        self.database = build_database(cfg, self.base, exclude=under_test, cache_dir=cache_dir)
+        self.recovery = attacker_database(train, self.base, cfg, under_test, cache_dir, skip_bad, device)
+        overlap = len(set(image_set(sc.database).by_content()) & set(train.by_content()))  # type: ignore[arg-type]
+        if overlap:
+            log.info("%d photo(s) of subspace.database are among the attacker's training photos: the decoys resemble "
+                     "real descriptors of its database", overlap)
+        return {"recovery": sc.recover, "recover_k": sc.recover_k if sc.recover == "density" else None,
+                "lifting": {"kind": sc.kind, "dim": sc.dim, "sub_databases": sc.sub_databases},
+                "recovery_database_size": len(self.recovery), "decoy_photos_in_attacker_database": overlap}
+
+    def _recovered(self, s: SampleSet, images: ImageSet, cfg: Config, desc: str) -> torch.Tensor:
+        """Each sample's descriptors lifted exactly as matching lifts them (same decoys, same
+        per-image seed; a mirrored copy seeded apart), then one descriptor recovered per subspace
+        with the attacker's database, the photo's own descriptors left out."""
+        from ninjadesc.features.subspace import lift
+        from ninjadesc.features.subspace_attacks import recover
+        from ninjadesc.utils import progress
+
+        if self.recovery is None or self.database is None:
+            raise NinjaError(f"{self.spec}: attacking lifted subspaces needs the attacker's database first "
+                             f"(Descriptor.prepare_recovery, as `ninjadesc attack` does)")
+        sc = cfg.subspace
+        content = dict(zip(images.names, images.content_hashes()))
+        out = torch.zeros_like(s.desc)
+        for i in progress(range(len(s)), desc=f"{desc}: recover ({sc.recover})", unit="img"):
+            v = s.valid[i]
+            if not v.any():
+                continue
+            name = s.names[i]
+            seed = stable_int(cfg.runtime.seed, "lift", name, "flip") if s.flipped[i] else \
+                stable_int(cfg.runtime.seed, "lift", name)
+            lifted = lift(s.desc[i][v], sc.kind, sc.dim, self.database, seed)
+            out[i][v] = recover(lifted, self.recovery.desc, sc.recover, sc.recover_k,
+                                self.recovery.owned_by(content[name]))
+        return out
 
 
 def samples_from_features(ff: FeatureFile, images: ImageSet, cfg: Config) -> SampleSet:

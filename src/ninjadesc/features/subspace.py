@@ -22,6 +22,9 @@ Matching compares subspaces by the distance between their nearest points
 
 A lifted set is packed in one tensor ``(N, m + 1, D)``: row 0 the anchor, rows 1… the orthonormal
 directions (:func:`pack` / :func:`unpack`).
+
+The attacks on a lifting (one descriptor recovered per subspace with an attacker's own real
+descriptors, then inverted) live in :mod:`ninjadesc.features.subspace_attacks`.
 """
 
 from __future__ import annotations
