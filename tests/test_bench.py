@@ -524,3 +524,46 @@ def test_bench_writes_only_into_a_folder_of_its_own(photo_sets, sequences, tmp_p
     (tmp_path / "file").write_text("x")
     r = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "file")])
     assert r.exit_code == 2 and "is a file" in r.output, r.output
+
+
+@pytest.mark.slow
+def test_bench_subspace_baseline_rows(photo_sets, sequences, tmp_path):
+    """--baselines subspace: rows subspace_m2 / subspace_m4 with MMA from the subspace matcher, the
+    recoveries as their attacks and the worst case over them, beside raw and NinjaDesc."""
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--lams", "1.0",
+            "--preset", "tiny", "--set", "joint_stage.lam=1.0", "--baselines", "subspace", "--out", str(tmp_path / "b")]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    out = tmp_path / "b"
+    res = json.loads((out / "results.json").read_text())
+    assert res["baselines"] == ["subspace"] and res["config"]["subspace"]["database"] == str(photo_sets["val"])
+    rows = res["bases"]["sift"]["rows"]
+    raw0 = json.loads((out / "sift" / "raw" / "attack" / "metrics.json").read_text())["per_image"]["ssim"]
+    for m in (2, 4):
+        row, folder = rows[f"subspace_m{m}"], out / "sift" / f"subspace_m{m}"
+        util = json.loads((folder / "utility" / "metrics.json").read_text())
+        assert row["subspace_dim"] == m and row["mma@3"] == util["mma"]["3"]
+        assert util["descriptor"] == "subspace:sift" and (folder / "utility" / "config.yaml").is_file()
+        assert Config.load(folder / "utility" / "config.yaml").subspace.dim == m
+        cells = {"direct": folder / "attack", "nearest": folder / "attack_nearest"}
+        measured = {n: json.loads((f / "metrics.json").read_text()) for n, f in cells.items()}
+        assert measured["direct"]["recovery"] == "density" and measured["nearest"]["recovery"] == "nearest"
+        assert measured["direct"]["lifting"]["dim"] == m
+        assert set(row["attacks"]) == {"direct", "nearest"}
+        worst = max(measured, key=lambda n: measured[n]["ssim"])
+        assert row["worst_case"]["attack"] == worst
+        floor = res["bases"]["sift"]["floor_ssim"]
+        want = 100 * (np.mean(raw0) - np.mean(measured[worst]["per_image"]["ssim"])) / (np.mean(raw0) - floor)
+        assert row["worst_case"]["gap_closed"] == pytest.approx(want)
+        assert row["gap_closed_pct"] == pytest.approx(100 * (rows["raw"]["ssim"] - row["ssim"]) / (rows["raw"]["ssim"] - floor))
+    report = (out / "report.md").read_text()
+    assert "sift lifted to subspaces, m = 2" in report and "sift lifted to subspaces, m = 4" in report
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0 and "nothing recomputed" in r.output
+    r = CliRunner().invoke(cli, [*args[:-2], "--baselines", "pca", "--out", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "unknown baseline 'pca'" in r.output
+    r = CliRunner().invoke(cli, [*args[:-2], "--set", f"subspace.database={photo_sets['test']}", "--out",
+                                 str(tmp_path / "d")])
+    assert r.exit_code == 2 and "are test photos" in r.output
+    assert not (tmp_path / "d" / "sift").exists()  # refused before the first cell

@@ -140,6 +140,16 @@ PRECISION_OPTION = click.option("--precision", type=click.Choice(PRECISION_CHOIC
                                      "or auto (bf16 where the CPU/GPU has native bf16, else fp32)")
 
 
+RUN_HELP = "a training run folder, or pretrained:NAME (a model shipped in the package; `ninjadesc info` lists them)"
+
+
+def _run_label(run_dir: str) -> str:
+    """What a feature file records as its NinjaNet: ``pretrained:NAME`` as given, a run folder resolved."""
+    from ninjadesc.pretrained import is_pretrained
+
+    return run_dir if is_pretrained(run_dir) else str(Path(run_dir).resolve())
+
+
 OVERWRITE_OPTION = click.option("--overwrite", is_flag=True, help="replace --out if it exists (refused otherwise)")
 
 
@@ -147,7 +157,7 @@ OVERWRITE_OPTION = click.option("--overwrite", is_flag=True, help="replace --out
 @click.option("--images", required=True, type=click.Path(), help="folder of images")
 @click.option("--base", default=None, help="base descriptor: sift, hardnet, sosnet, tfeat, hynet, hardtfeat")
 @click.option("--run", "run_dir", default=None, type=click.Path(file_okay=False),
-              help="a training run folder: write its NinjaDesc (the base is the run's)")
+              help=RUN_HELP + ": write its NinjaDesc (the base is the run's)")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="local weight file of the base")
 @click.option("--detector", type=click.Choice(["harris", "dog"]), default=None,
               help="keypoint detector (default: the preset's match detector)")
@@ -174,7 +184,7 @@ def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_i
 
         _, b, net = load_run(run_dir, "cpu", weights)
         encoder = build_encoder(net, precision)
-        attrs = {"ninjanet": str(Path(run_dir).resolve()), "precision": encoder.precision}
+        attrs = {"ninjanet": _run_label(run_dir), "precision": encoder.precision}
     else:
         b = build_base(base, weights, "cpu")
     s = main(cfg, images, b, out, detector, encoder, skip_bad=skip_bad_images, extra_attrs=attrs)
@@ -183,7 +193,7 @@ def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_i
 
 
 @cli.command(epilog=example('ninjadesc convert --run runs/sift_l10 --features sift.h5 --out ninjadesc.h5'), short_help='Convert a base-descriptor .h5 into NinjaDesc.')
-@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
+@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help=RUN_HELP)
 @click.option("--features", required=True, type=click.Path(dir_okay=False), help="feature file of the run's base")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="feature file to write")
 @OVERWRITE_OPTION
@@ -207,13 +217,13 @@ def convert(run_dir, features, out, overwrite, weights, precision) -> None:
                          f"the run was trained on {base.key}; extract with the run's base first")
     enc = build_encoder(net, precision)
     s = convert_file(ff.path, out, enc, net.dim,
-                     {**ff.attrs, "ninjanet": str(Path(run_dir).resolve()), "precision": enc.precision})
+                     {**ff.attrs, "ninjanet": _run_label(run_dir), "precision": enc.precision})
     click.echo(f"converted {s['images']} images ({s['descriptors']} descriptors) to NinjaDesc: {out} — "
                f"{s['descriptors_per_s']:.3g} descriptors/s, peak memory {s['peak_rss_mib']:.0f} MiB")
 
 
 @cli.command(epilog=example('ninjadesc export --run runs/sift_l10 --out ninjanet.onnx'), short_help="Export a run's NinjaNet to ONNX (BatchNorms folded).")
-@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
+@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help=RUN_HELP)
 @click.option("--format", "fmt", type=click.Choice(["onnx"]), default="onnx", show_default=True,
               help="model format (ONNX: NinjaNet with its BatchNorms folded, fp32)")
 @click.option("--opset", type=int, default=None, help="ONNX opset (default: the project's)")
@@ -227,14 +237,15 @@ def export(run_dir, fmt, opset, out, overwrite) -> None:
     refuse_existing(out, overwrite)
     cfg, net, meta = read_run(run_dir)  # NinjaNet alone: the base descriptor (and its weights) is not needed
     base_key = meta.get("base") or cfg.base
-    s = export_onnx(net.eval(), out, {"base": base_key, "run": Path(run_dir).name, "ninjadesc_version": __version__,
+    s = export_onnx(net.eval(), out, {"base": base_key, "run": Path(_run_label(run_dir)).name,
+                                      "ninjadesc_version": __version__,
                                       "lam": str(cfg.joint_stage.lam)}, opset or ONNX_OPSET)
     click.echo(f"wrote {out}: ONNX opset {s['opset']}, input 'descriptors' (N, {s['dim']}) float32 unit "
                f"{base_key} descriptors, output 'ninjadesc' (N, {s['dim']})")
 
 
 @cli.command(epilog=example('ninjadesc soften --run runs/sift_l10 --strength 0.5 --out runs/sift_l10_half'), short_help='A residual NinjaNet with a scaled gate, no retraining.')
-@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
+@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help=RUN_HELP)
 @click.option("--strength", required=True, type=float,
               help="the residual gate's factor: 1 = the run itself, 0 = its base descriptor")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="the new run folder")
@@ -249,7 +260,7 @@ def soften(run_dir, strength, out) -> None:
 
 
 @cli.command(epilog=example('ninjadesc precision --run runs/sift_l10 --sequences data/sequences --out precision.json'), short_help='Matching cost of bf16 vs fp32 NinjaNet inference.')
-@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help="a training run folder")
+@click.option("--run", "run_dir", required=True, type=click.Path(file_okay=False), help=RUN_HELP)
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences (repeatable)")
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="the base's weight file, if moved")
@@ -493,6 +504,10 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
                    "tiny: direct]")
 @click.option("--faces", "faces_dir", default=None, type=click.Path(file_okay=False),
               help="face photos: every row's attacker scored on them, with face-detection rates and faces.png")
+@click.option("--baselines", default="",
+              help="other privacy-preserving descriptors as rows: subspace (the base lifted to affine subspaces of "
+                   "dimension 2 and 4, Dusmanu et al.; decoys from subspace.database, default the --val-images "
+                   "folder; attacked by recovering a descriptor per subspace)")
 @click.option("--jobs", default=1, show_default=True, type=click.IntRange(min=1),
               help="cells computed side by side in this many processes, the CPU cores shared out between them "
                    "(runtime.threads each, when set); on a 2-core CPU 2 finishes sooner than 1")
@@ -500,7 +515,7 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
               help="bench folder: one folder per cell, results.json, report.md / .html (rerun to resume)")
 @config_options(set_example="attack.steps=4000")
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
-          seeds, train_seeds, sfm_dir, attacks, faces_dir, jobs, out, cache, cfg: Config) -> None:
+          seeds, train_seeds, sfm_dir, attacks, faces_dir, baselines, jobs, out, cache, cfg: Config) -> None:
     """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
     from ninjadesc.bench import Bench, default_lams
 
@@ -514,10 +529,17 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
                           {"train": train_images, "val": val_images, "test": test_images})
     w = _name_files("--weights", weights)
     base_list = [b.strip() for b in bases.split(",") if b.strip()]
+    baseline_list = [b.strip() for b in baselines.split(",") if b.strip()]
+    if "subspace" in baseline_list and not cfg.subspace.database:
+        if not val_images:
+            raise click.UsageError("--baselines subspace takes its decoys from photos not under test: give "
+                                   "--set subspace.database=DIR (or --val-images DIR, the default)")
+        cfg = cfg.with_overrides({"subspace.database": str(val_images)})
     d = _dist_device(cfg)
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
               skip_bad_images, _seed_list("--seeds", seeds), sfm_dir, (None if attacks is None else [a.strip() for a in attacks.split(",") if a.strip()]),
-              _image_set(faces_dir) if faces_dir else None, jobs, _seed_list("--train-seeds", train_seeds))
+              _image_set(faces_dir) if faces_dir else None, jobs, _seed_list("--train-seeds", train_seeds),
+              baseline_list)
     b.run()
     if d.is_main:
         click.echo((Path(out) / "report.md").read_text().split("## Trade-off")[0])
@@ -647,14 +669,74 @@ def speed(images, n_images, bases, weights, batches, repeats, row_seconds, what,
     click.echo(format_report(res), nl=False)
 
 
+@cli.command(epilog=example('ninjadesc audit --images my_photos/ --out audit/'), short_help='What the packaged attackers recover from your photos.')
+@click.option("--images", required=True, type=click.Path(file_okay=False), help="folder of your photos (any size)")
+@click.option("--model", default="sift", show_default=True, help="packaged model (`ninjadesc info` lists them)")
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="folder for reconstructions.png, metrics.json and report.html")
+@click.option("--overwrite", is_flag=True, help="write into a non-empty --out (only the three files above are replaced)")
+@click.option("--skip-bad-images", is_flag=True, help="skip unreadable images (counted in the log)")
+@click.option("--cache", type=click.Path(file_okay=False), default=None,
+              help="cache folder for base descriptors (default ~/.cache/ninjadesc or $NINJADESC_CACHE)")
+def audit(images, model, out, overwrite, skip_bad_images, cache) -> None:
+    """Your photos → raw SIFT, the packaged NinjaDesc and keypoints only → the packaged attackers'
+    reconstructions, with SSIM and face detection: the leak at a glance, no training."""
+    from ninjadesc.evaluation.audit import format_audit, run_audit
+
+    o = Path(out)
+    if o.exists() and any(o.iterdir()) and not overwrite:
+        raise NinjaError(f"--out {out} is not empty; pass --overwrite (only reconstructions.png, metrics.json and "
+                         f"report.html are replaced) or choose another folder")
+    seed_everything(0)
+    click.echo(format_audit(run_audit(_image_set(images), o, model, cache, skip_bad_images)), nl=False)
+
+
+@cli.command(epilog=example('ninjadesc package --bench bench/ --out my_models/sift --fp16 --test-images photos/test'), short_help='Package a bench\'s default run and attackers as pretrained:NAME.')
+@click.option("--bench", required=True, type=click.Path(file_okay=False, exists=True), help="a finished bench folder")
+@click.option("--base", default="sift", show_default=True, help="which base of the bench")
+@click.option("--name", default=None, help="the model's name in pretrained:NAME (default: the base)")
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="new folder for the packaged model (put it in $NINJADESC_PRETRAINED/NAME to use it)")
+@click.option("--fp16", is_flag=True, help="store the attackers in float16 if that moves no test SSIM by more than "
+                                           "--fp16-tolerance (measured on --test-images)")
+@click.option("--fp16-tolerance", default=0.002, show_default=True, type=float, help="largest test SSIM change allowed")
+@click.option("--test-images", type=click.Path(file_okay=False), default=None,
+              help="the bench's test photos (needed by --fp16 to measure the change)")
+@click.option("--licence", default="", help="licence note for the training photos, recorded in the card")
+@click.option("--cache", type=click.Path(file_okay=False), default=None,
+              help="cache folder for base descriptors (default ~/.cache/ninjadesc or $NINJADESC_CACHE)")
+def package(bench, base, name, out, fp16, fp16_tolerance, test_images, licence, cache) -> None:
+    """Write a packaged model (card, run files, attackers; every file checksummed) from a finished bench."""
+    from ninjadesc.pretrained import build, card_text, fp16_change
+
+    cmd = " ".join(["ninjadesc", *sys.argv[1:]])
+    change = None
+    if fp16:
+        if not test_images:
+            raise click.UsageError("--fp16 measures its SSIM change on the test photos: give --test-images")
+        change = fp16_change(Path(bench), base, _image_set(test_images), cache)
+        worst = max(abs(v) for v in change.values())
+        if worst > fp16_tolerance:
+            click.echo(f"float16 moves a test SSIM by {worst:.4f} > {fp16_tolerance}: storing float32")
+            fp16 = False
+    card = build(Path(bench), Path(out), base, name, fp16, licence, [cmd], change)
+    click.echo(card_text(card))
+
+
 @cli.command(epilog=example('ninjadesc info'), short_help='Versions, machine, and the registered bases and presets.')
 def info() -> None:
-    """Library versions, machine and the registries (bases, presets, architectures)."""
+    """Library versions, machine, the registries (bases, presets, architectures) and the packaged models' cards."""
     from ninjadesc.features.descriptors import REGISTRY
     from ninjadesc.models.inversion import ARCHS
 
+    from ninjadesc.pretrained import available, root, verify
+
+    cards = {}
+    for name in available():
+        c = verify(root() / name)
+        cards[f"pretrained:{name}"] = {k: v for k, v in c.items() if k != "files"}
     click.echo(json.dumps({"ninjadesc": __version__, **environment(), "bases": {k: v.about for k, v in REGISTRY.items()},
-                           "presets": list(PRESETS), "inversion_archs": list(ARCHS)}, indent=2))
+                           "presets": list(PRESETS), "inversion_archs": list(ARCHS), "pretrained": cards}, indent=2))
 
 
 def main() -> None:

@@ -195,6 +195,9 @@ class AttackConf:
     n_figure: int = 6  # test images shown in reconstructions.png
     inverse_mlp_steps: int = 5_000  # the learned-inverse attack's MLP
     oracle_k: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])
+    # the bench's attacks when --attacks is not given (a row's privacy is the worst case over them);
+    # the learned inverse recovers most of what the direct attack misses and costs ~2 min a row at cpu
+    matrix: list[str] = field(default_factory=lambda: ["direct", "inverse-mlp"])
 
 
 @dataclass

@@ -31,7 +31,9 @@ def soften_run(run: str | Path, strength: float, out: str | Path) -> dict[str, A
     """Write ``out``: the run folder ``run`` with its NinjaNet's gate multiplied by ``strength`` (≥ 0).
     Returns what ``out/softened.json`` records: the trained run, the strength relative to it, the
     gate before and after."""
-    run, out = Path(run), Path(out)
+    from ninjadesc.pretrained import run_dir
+
+    run, out = run_dir(run), Path(out)  # pretrained:NAME: the packaged model's folder
     if not math.isfinite(strength) or strength < 0:
         raise NinjaError(f"strength must be a finite number ≥ 0 (1 = the run itself, 0 = its base descriptor); "
                          f"got {strength}")

@@ -17,9 +17,17 @@ bench resumes where it stopped (and a finished one does no work)::
     OUT/<base>/<raw|lam_λ>/sfm/<scene>/       with ``--sfm DIR``: ``ninjadesc sfm`` on each scene
     OUT/<base>/<raw|lam_λ>/localize/<scene>/  and ``ninjadesc localize`` where it has gt_cameras/
 
-``--attacks direct,long,adaptive,inverse-mlp,nn,uresnet`` adds, beside each ``attack/``, a cell
-``attack_<name>/`` per other attack (on raw the ones that apply: long, uresnet); each row then
-carries every attack's figures and the worst case (the highest SSIM) in ``results.json``.
+``--attacks direct,long,adaptive,inverse-mlp,nn,uresnet`` (default ``attack.matrix``:
+direct,inverse-mlp) adds, beside each ``attack/``, a cell ``attack_<name>/`` per other attack (on raw
+the ones that apply: long, uresnet); each row then carries every attack's figures and gap closed,
+and the worst case over them with its own interval, in ``results.json`` (every attack at the
+config's attacker seed, against raw's attacker of that seed: :func:`.summary.matrix_row`).
+
+``--baselines subspace`` adds the affine-subspace baseline (Dusmanu et al., CVPR 2021) as rows::
+
+    OUT/<base>/subspace_m<m>/utility/            MMA etc. with the subspace-to-subspace matcher (m = 2, 4)
+    OUT/<base>/subspace_m<m>/attack/             a fresh attacker on the descriptors recovered by subspace.recover
+    OUT/<base>/subspace_m<m>/attack_<recovery>/  the same through each other recovery (the row's matrix)
 
 Extra attacker seeds (``--seeds 0,1,2``) add sibling cells ``attack_seed<s>/`` to the headline
 cells — raw, keypoints only and the default λ (``joint_stage.lam``) — in the same folder; every

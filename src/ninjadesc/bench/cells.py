@@ -50,6 +50,18 @@ ATTACKS: dict[str, dict[str, Any]] = {
 }
 
 
+# The subspace baseline (``bench --baselines subspace``): the base lifted to affine subspaces of
+# these dimensions (Dusmanu et al., CVPR 2021; the NinjaDesc paper compares m = 2), rows
+# ``subspace_m<m>``. Its attacks are the recoveries: ``attack/`` with the config's
+# (``subspace.recover``) and ``attack_<recovery>/`` with each other one; the worst case is over them.
+SUBSPACE_DIMS = (2, 4)
+BASELINES = ("subspace",)
+
+
+def subspace_row(m: int) -> str:
+    return f"subspace_m{m}"
+
+
 def lam_name(lam: float) -> str:
     return f"lam_{lam:g}"
 
@@ -147,7 +159,7 @@ class Cells:
                  cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False,
                  seeds: list[int] | None = None, sfm_dir: str | Path | None = None,
                  attacks: list[str] | None = None, faces: ImageSet | None = None, jobs: int = 1,
-                 train_seeds: list[int] | None = None):
+                 train_seeds: list[int] | None = None, baselines: list[str] | None = None):
         from ninjadesc.bench.inputs import sfm_scenes
 
         self.cfg, self.images = cfg, images
@@ -162,6 +174,13 @@ class Cells:
         unknown = [a for a in self.attack_names if a not in ATTACKS]
         if unknown:
             raise NinjaError(f"unknown attack {unknown[0]!r}; choose from {', '.join(ATTACKS)}")
+        self.baselines = list(dict.fromkeys(baselines or []))
+        bad = [b for b in self.baselines if b not in BASELINES]
+        if bad:
+            raise NinjaError(f"unknown baseline {bad[0]!r}; choose from {', '.join(BASELINES)}")
+        if "subspace" in self.baselines and not cfg.subspace.database:
+            raise NinjaError("the subspace baseline lifts descriptors with decoys from photos not under test: "
+                             "--set subspace.database=DIR (e.g. the validation photos' folder)")
         self._utility_data: UtilityData | None = None
         # the last stages 1–2 prepared in this process, (base, training seed) → (data, Θ, Φ, results),
         # so that one process trains every λ from them without preparing the data again
@@ -202,6 +221,22 @@ class Cells:
             return f"{row}:{base}", self.out / base / str(row)
         run = self.run_dir(base, float(row), train_seed)
         return str(run), run
+
+    def subspace_dims(self) -> list[int]:
+        """The subspace baseline's dimensions (none without ``--baselines subspace``)."""
+        return list(SUBSPACE_DIMS) if "subspace" in self.baselines else []
+
+    def subspace_recoveries(self) -> list[str]:
+        """The subspace rows' attacks besides ``attack/`` (the config's recovery): every other recovery."""
+        from ninjadesc.features.subspace_attacks import RECOVERIES
+
+        return [r for r in RECOVERIES if r != self.cfg.subspace.recover]
+
+    def subspace_cfg(self, base: str, m: int, recover: str | None = None) -> Config:
+        over: dict[str, Any] = {"subspace.dim": m}
+        if recover is not None:
+            over["subspace.recover"] = recover
+        return self.base_cfg(base).with_overrides(over)
 
     def seeds_for(self, row: str | float) -> list[int]:
         """Attacker seeds of a row: all of them for the headline rows (raw, keypoints only, the
@@ -248,6 +283,10 @@ class Cells:
             self.row_attack(base, *args)
         elif kind in ("sfm", "localize"):
             self.scene(kind, base, *args)
+        elif kind == "subspace-attack":
+            self.subspace_attack(base, *args)
+        elif kind == "subspace-utility":
+            self.subspace_utility(base, *args)
         else:
             raise NinjaError(f"unknown bench cell kind {kind!r}")
 
@@ -282,21 +321,35 @@ class Cells:
                 + (f" ({other!r} is not one of them)" if other is not None else ""))
 
     def attack(self, spec: str, weights: str | None, folder: Path, floor: float | None = None,
-               seed: int | None = None, name: str = "direct", raw_attack: Path | None = None) -> None:
+               seed: int | None = None, name: str = "direct", raw_attack: Path | None = None,
+               cfg: Config | None = None) -> None:
+        """One attack cell; ``cfg``: the row's own settings (a subspace row's lifting), else the bench's."""
         a = ATTACKS[name]
-        steps = self.cfg.attack.steps * a.get("steps_factor", 1)
+        cfg = cfg or self.cfg
+        steps = cfg.attack.steps * a.get("steps_factor", 1)
+        sections = (*ATTACK_SECTIONS, "subspace") if spec.startswith("subspace:") else ATTACK_SECTIONS
 
         def fn():
             desc = resolve(spec, weights)
-            run_attack(self.cfg, desc, self.images["train"], self.images["val"], self.images["test"], folder,
+            run_attack(cfg, desc, self.images["train"], self.images["val"], self.images["test"], folder,
                        self.d, a["mode"], a.get("arch"), steps, seed=seed, cache_dir=self.cache_dir,
                        resume=True, skip_bad=self.skip_bad, raw_attack=raw_attack, floor_ssim=floor)
 
-        expect = {"seed": self.cfg.runtime.seed if seed is None else seed, "mode": a["mode"]}
+        expect = {"seed": cfg.runtime.seed if seed is None else seed, "mode": a["mode"]}
         if spec != "mean-image":
             expect["steps"] = steps
         what = f"attack {spec}" + (f" ({name})" if name != "direct" else "") + (f" (seed {seed})" if seed is not None else "")
-        self._cell(folder, what, fn, self.cfg, ATTACK_SECTIONS, expect, self._same_test_photos)
+        self._cell(folder, what, fn, cfg, sections, expect, self._same_test_photos)
+
+    def subspace_attack(self, base: str, m: int, recover: str | None = None) -> None:
+        """A subspace row's attack: the config's recovery (``attack/``) or ``recover`` (``attack_<recover>/``)."""
+        folder = self.out / base / subspace_row(m) / ("attack" if recover is None else f"attack_{recover}")
+        self.attack(f"subspace:{base}", self.weights.get(base), folder, self.floor_of(base),
+                    cfg=self.subspace_cfg(base, m, recover))
+
+    def subspace_utility(self, base: str, m: int) -> None:
+        self.utility(f"subspace:{base}", self.weights.get(base), self.out / base / subspace_row(m) / "utility",
+                     self.subspace_cfg(base, m))
 
     def row_attack(self, base: str, row: str | float, seed: int | None, name: str = "direct",
                    train_seed: int | None = None) -> None:
@@ -310,16 +363,22 @@ class Cells:
         else:
             self.attack(spec, w, folder / f"attack_{name}", floor, None, name, self.raw_direct(base))
 
-    def utility(self, spec: str, weights: str | None, folder: Path) -> None:
+    def utility(self, spec: str, weights: str | None, folder: Path, cfg: Config | None = None) -> None:
         sequences = ", ".join(str(p) for p in self.sequences)  # as `ninjadesc utility` records them
+        cfg = cfg or self.cfg
+        sections = (*UTILITY_SECTIONS, "subspace") if spec.startswith("subspace:") else UTILITY_SECTIONS
 
         def fn():
-            m = {**evaluate_utility(resolve(spec, weights), self.utility_data()), "sequences": sequences}
+            data = self.utility_data()
+            if cfg is not self.cfg:  # the same sequences and patches, matched under the row's settings
+                data = copy.copy(data)
+                data.cfg = cfg
+            m = {**evaluate_utility(resolve(spec, weights), data), "sequences": sequences}
             folder.mkdir(parents=True, exist_ok=True)
-            self.cfg.save(folder / "config.yaml")
+            cfg.save(folder / "config.yaml")
             write_json(folder / "metrics.json", m)
 
-        self._cell(folder, f"utility {spec}", fn, self.cfg, UTILITY_SECTIONS, {"sequences": sequences})
+        self._cell(folder, f"utility {spec}", fn, cfg, sections, {"sequences": sequences})
 
     def scene(self, kind: str, base: str, key: str, scene: str | Path) -> None:
         """``sfm`` or ``localize`` (a scene with ``gt_cameras/``) of row ``key`` (raw or ``lam_<λ>``) on one

@@ -82,7 +82,7 @@ def check_out(b: Cells) -> None:
 
 def check_inputs(b: Cells) -> None:
     """Refuse any input the bench's cells would refuse later (bases and weights, sequences, face
-    photos, SfM scenes; the attack names are checked when the bench is made), and an ``--out`` that
+    photos, the subspace baseline's decoy photos, SfM scenes; the attack names are checked when the bench is made), and an ``--out`` that
     is not the bench's."""
     check_out(b)
     from ninjadesc.data.sequences import read_sequence_roots
@@ -110,5 +110,13 @@ def check_inputs(b: Cells) -> None:
         except NinjaError as e:  # the face photos stand in for the test photos there
             raise NinjaError(f"--faces: {e}") from e
         FaceDetector()  # OpenCV and its face cascade
+    if b.subspace_dims():
+        from ninjadesc.data.images import image_set
+
+        decoys = image_set(b.cfg.subspace.database)  # a missing or empty folder is refused here
+        shared = set(decoys.by_content()) & set(b.images["test"].by_content())
+        if shared:
+            raise NinjaError(f"--baselines subspace: {len(shared)} photo(s) of subspace.database "
+                             f"{b.cfg.subspace.database} are test photos; the decoys must come from other photos")
     for scene in b.sfm_scenes:
         check_scene(b.cfg, scene)

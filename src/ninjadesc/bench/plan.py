@@ -6,7 +6,7 @@ import copy
 import logging
 from typing import TYPE_CHECKING
 
-from ninjadesc.bench.cells import attack_folder, lam_name
+from ninjadesc.bench.cells import attack_folder, lam_name, subspace_row
 from ninjadesc.jobs import Task, check_plan
 from ninjadesc.utils import NinjaError
 
@@ -61,6 +61,12 @@ def plan(b: Cells) -> list[Task]:
                 if primary:
                     tasks += [Task(f"{run}/attack_{n}", "cell", ("attack", base, lam, None, n, ts),
                                    after + floor + (raw_direct,), 5) for n in b.matrix_names(lam)]
+        # the subspace baseline: utility and the recovery attacks of each dimension, after the floor
+        for m in b.subspace_dims():
+            row = key(subspace_row(m))
+            tasks.append(Task(f"{row}/utility", "cell", ("subspace-utility", base, m), priority=4))
+            tasks += [Task(f"{row}/{'attack' if r is None else f'attack_{r}'}", "cell", ("subspace-attack", base, m, r),
+                           floor, 3) for r in (None, *b.subspace_recoveries())]
         for scene in b.sfm_scenes:
             kinds = ("sfm", "localize") if (scene / "gt_cameras").is_dir() else ("sfm",)
             for row, after in (("raw", ()), *((lam_name(lam), trained[lam]) for lam in b.lams)):

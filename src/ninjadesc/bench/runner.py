@@ -48,14 +48,11 @@ class Bench(Cells):
         """The direct attackers of every row scored on the face photos, with the face-detection
         rate of their reconstructions: ``(rows, figure columns, figure captions)``."""
         from ninjadesc.evaluation.attack import mean_image
-        from ninjadesc.evaluation.faces import FaceDetector, detection_rate, load_attacker
+        from ninjadesc.evaluation.faces import FaceDetector, detection_rate, score_attackers
         from ninjadesc.evaluation.image_metrics import batch_metrics
-        from ninjadesc.inverter import predict
-        from ninjadesc.utils import amp_dtype
 
         faces = self.face_images  # kept apart from the training photos (checked before the first cell)
         detector = FaceDetector()
-        dev, amp = self.d.device, amp_dtype(self.cfg.runtime.amp, self.d.device)
         targets = None
         preds: list[tuple[str, torch.Tensor]] = []
         for base in self.bases:
@@ -64,10 +61,9 @@ class Bench(Cells):
             rows += [(f"{base} {lam_name(lam)}", str(root / lam_name(lam)), root / lam_name(lam) / "attack")
                      for lam in self.lams]
             rows += [(f"kponly:{base}", f"kponly:{base}", root / "kponly" / "attack")]
-            for key, spec, cell in rows:
-                s = resolve(spec, w).samples(faces, self.base_cfg(base), False, self.cache_dir, self.skip_bad, "faces")
-                targets = s.images if targets is None else targets
-                preds.append((key, predict(load_attacker(cell), s, self.cfg.attack.batch, dev, amp)))
+            targets, by_key = score_attackers(faces, [(k, resolve(spec, w), cell) for k, spec, cell in rows],
+                                              self.base_cfg(base), self.d.device, self.cache_dir, self.skip_bad)
+            preds += list(by_key.items())
         mean = mean_image(self.images["train"], self.cfg, self.skip_bad)
         preds.append(("mean-image", mean.expand_as(targets).clone()))
         out: dict[str, Any] = {}

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ninjadesc.bench.cells import attack_folder, lam_name, record_floor
+from ninjadesc.bench.cells import attack_folder, lam_name, record_floor, subspace_row
 from ninjadesc.evaluation.attack import load_attack
 from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean, worst_case_privacy
 from ninjadesc.utils import NinjaError, environment, read_json
@@ -84,6 +84,13 @@ def collect(b: Cells) -> dict[str, Any]:
                              "train_seed_runs": runs}
         per_base[base].update({"mean-image": {"attack": [load_attack(b.mean_dir())]}, "lams": lam_rows,
                                "floor_ssim": floor})
+        sub = {}
+        for m in b.subspace_dims():
+            folder = root / subspace_row(m)
+            sub[m] = {"attack": direct(folder, [s0]), "utility": read_json(folder / "utility" / "metrics.json"),
+                      "matrix": {r: photos.load(folder / f"attack_{r}") for r in b.subspace_recoveries()}}
+        if sub:
+            per_base[base]["subspace"] = sub
         if b.sfm_scenes:
             sfm: dict[str, Any] = {}
             for scene in b.sfm_scenes:
@@ -240,7 +247,8 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                            "headline_lambda": bench.cfg.joint_stage.lam, "bases": {},
                            "lams": bench.lams, "command": bench.command, "environment": environment(),
                            "images": {k: len(v) for k, v in bench.images.items()},
-                           "sequences": ", ".join(map(str, bench.sequences)), "config": bench.cfg.to_dict()}
+                           "sequences": ", ".join(map(str, bench.sequences)), "config": bench.cfg.to_dict(),
+                           "baselines": bench.baselines}
     total = 0.0
     mean_wall = 0.0
     for base, b in per_base.items():
@@ -264,10 +272,17 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                                    "adversary_val_ssim": _selected(r["train"]["stages"]["stage3_joint"]).get(
                                        "val_adversary_ssim"),
                                    "stage3_selected_epoch": r["train"].get("stage3_selected_epoch")}
+        for m, r in (b.get("subspace") or {}).items():
+            # the baseline: its attacks are the recoveries (direct: the config's, subspace.recover)
+            att = attack_row(r["attack"])
+            rows[subspace_row(m)] = {"subspace_dim": m, "recovery": r["attack"][0].get("recovery"),
+                                     "recovered_cosine": r["attack"][0].get("recovered_cosine"), **att,
+                                     **utility_row(r["utility"], raw_u),
+                                     **matrix_row(r["attack"][0], r["matrix"], raw0, floors0, seed)}
         raw_ssim, floor = rows["raw"]["ssim"], b["floor_ssim"]
         floors = [rows["kponly"]["ssim_per_image"], rows["mean-image"]["ssim_per_image"]]
-        for lam in b["lams"]:
-            r = rows[lam_name(lam)]
+        for key in [lam_name(lam) for lam in b["lams"]] + [subspace_row(m) for m in b.get("subspace") or {}]:
+            r = rows[key]
             gap = raw_ssim - floor
             r["gap_closed_pct"] = 100.0 * (raw_ssim - r["ssim"]) / gap if gap > 0 else None
             ci = paired_privacy(rows["raw"]["ssim_per_image"], _per_image(r), floors, bench.cfg.runtime.seed)
@@ -291,6 +306,8 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                   for k in ("stage1_utility", "stage2_inversion")]
         if "sfm" in b:
             walls += [m.get("wall_s") or 0 for sc in b["sfm"].values() for r in sc.values() for m in r.values()]
+        # the subspace baseline's utility (its attacks are counted with every row's above)
+        walls += [(r["utility"] or {}).get("seconds", 0) for r in (b.get("subspace") or {}).values()]
         total += sum(walls)
         out["bases"][base] = {"rows": rows, "floor_ssim": floor, "floor_from": "kponly" if rows["kponly"]["ssim"] >=
                               rows["mean-image"]["ssim"] else "mean-image", "compute_s": sum(walls),

@@ -76,15 +76,37 @@ def detection_rate(detector: FaceDetector, originals: torch.Tensor, recons: torc
 
 
 def load_attacker(cell: Path) -> torch.nn.Module:
-    """The Φ a direct attack cell trained (``attacker.safetensors``), in eval mode."""
+    """The Φ an attack cell trained (``attacker.safetensors``; its architecture from the cell's
+    ``metrics.json``, or ``attacker.json`` in a packaged model), in eval mode, in fp32."""
     from ninjadesc.engine import load_weights
     from ninjadesc.models.inversion import build_inversion
     from ninjadesc.utils import read_json
 
+    cell = Path(cell)
     file = cell / "attacker.safetensors"
     if not file.is_file():
         raise NinjaError(f"{cell} holds no trained attacker (attacker.safetensors)")
-    m = read_json(cell / "metrics.json")
+    info = cell / "attacker.json" if (cell / "attacker.json").is_file() else cell / "metrics.json"
+    m = read_json(info)
     phi = build_inversion(m["arch"], 128, m["widths"], False)
-    load_weights(file, {"phi": phi})
+    load_weights(file, {"phi": phi})  # float16 weights (a packaged attacker) are cast to the fp32 parameters
     return phi.eval()
+
+
+def score_attackers(images, rows: list[tuple[str, Any, Path]], cfg, device: torch.device | str = "cpu",
+                    cache_dir=None, skip_bad: bool = False, tag: str = "faces"
+                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Trained attackers run on new photos: ``rows`` of ``(key, descriptor, attack cell)`` (a
+    :class:`~ninjadesc.evaluation.spec.Descriptor`) → the photos at the attackers' scale ``(N, 3,
+    S, S)`` in [0, 1] and each row's reconstructions of them, same shape. ``cfg`` sets the scale and
+    the keypoints (the attackers' own); ``tag`` names the photos' sample cache."""
+    from ninjadesc.inverter import predict
+    from ninjadesc.utils import amp_dtype
+
+    amp = amp_dtype(cfg.runtime.amp, torch.device(device))
+    targets, preds = None, {}
+    for key, desc, cell in rows:
+        s = desc.samples(images, cfg, False, cache_dir, skip_bad, tag)
+        targets = s.images if targets is None else targets
+        preds[key] = predict(load_attacker(cell), s, cfg.attack.batch, device, amp)
+    return targets, preds

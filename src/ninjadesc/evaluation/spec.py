@@ -5,6 +5,7 @@ SPEC forms:
 - ``raw:NAME``       a base descriptor (``raw:sift``; ``--weights FILE`` where it needs weights);
 - ``RUN``            a run folder of ``ninjadesc train`` (its base + trained NinjaNet);
 - ``run:RUN``        the same, explicitly;
+- ``pretrained:NAME`` a model shipped in the package (:mod:`ninjadesc.pretrained`), used as a run folder;
 - ``file:PATH.h5``   bring-your-own descriptors from a feature file (keypoints included);
 - ``kponly:NAME``    keypoint-only: NAME's keypoints, every descriptor replaced by one constant
   unit vector, so an attacker sees positions only;
@@ -197,8 +198,11 @@ def samples_from_features(ff: FeatureFile, images: ImageSet, cfg: Config) -> Sam
 # --------------------------------------------------------------------------- resolving
 def read_run(run: str | Path) -> tuple[Config, NinjaNet, dict[str, str]]:
     """A trained run folder's config, its NinjaNet (on the CPU, as built) and the metadata of its
-    weights, without building the base descriptor."""
-    run = Path(run)
+    weights, without building the base descriptor. ``pretrained:NAME`` reads the packaged model
+    (its files checked against their checksums first)."""
+    from ninjadesc.pretrained import run_dir
+
+    run = run_dir(run)
     cfg_file, net_file = run / "config.yaml", run / "ninjanet.safetensors"
     if not cfg_file.is_file() or not net_file.is_file():
         raise NinjaError(f"{run} is not a training run folder (needs config.yaml and ninjanet.safetensors; "
@@ -242,7 +246,12 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
     if kind == "file" and rest:
         ff = open_features(rest)
         return Descriptor(spec, "file", features=ff)
-    path = Path(rest if kind == "run" else spec)
+    if kind == "pretrained":
+        from ninjadesc.pretrained import model_dir
+
+        path = model_dir(spec)  # checked against its card's checksums; unknown names are refused
+    else:
+        path = Path(rest if kind == "run" else spec)
     if path.is_dir():
         _, base, net = load_run(path, device, weights)
         enc = None
@@ -252,7 +261,7 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
             enc = build_encoder(net, precision, device)
         return Descriptor(spec, "run", base=base, ninjanet=net, run=path, encoder=enc)
     raise NinjaError(f"cannot understand descriptor {spec!r}: use raw:NAME, kponly:NAME, subspace:NAME, "
-                     f"file:PATH.h5, mean-image or a training run folder")
+                     f"file:PATH.h5, mean-image, pretrained:NAME or a training run folder")
 
 
 def features_for_image(d: Descriptor, name: str, img: torch.Tensor, cfg: Config,

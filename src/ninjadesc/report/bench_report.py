@@ -27,8 +27,20 @@ def _ci(v: list[float] | None, fmt: str = "{:.3f}") -> str:
 
 
 def _lam_keys(rows: dict[str, Any]) -> list[str]:
-    """A base's λ rows (``lam_<λ>``), by λ."""
-    return sorted((k for k in rows if k.startswith("lam_")), key=lambda k: rows[k]["lambda"])
+    """A base's λ rows (``lam_<λ>``), by λ, then its subspace baseline's (``subspace_m<m>``), by m."""
+    lams = sorted((k for k in rows if k.startswith("lam_")), key=lambda k: rows[k]["lambda"])
+    return lams + sorted((k for k in rows if k.startswith("subspace_m")), key=lambda k: rows[k]["subspace_dim"])
+
+
+def _label(base: str, key: str, x: dict[str, Any]) -> str:
+    """A row's name in the tables."""
+    if key == "raw":
+        return f"raw {base}"
+    if key.startswith("subspace_m"):
+        return f"{base} lifted to subspaces, m = {x['subspace_dim']}"
+    if key in ("kponly", "mean-image"):
+        return {"kponly": "keypoints only", "mean-image": "mean image"}[key]
+    return f"NinjaDesc λ={x['lambda']:g}"
 
 
 HEADLINE_ATTACKS = ("direct", "inverse-mlp", "adaptive")  # always a column of the headline table
@@ -39,7 +51,9 @@ HEADLINE_NOTE = (
     "than keypoint positions alone. direct: a fresh attacker trained from scratch (the mean over the attacker "
     "seeds, interval over photos and training seeds); every other attack at the config's attacker seed, paired "
     "per photo with raw's attacker of that seed; worst case: the attack leaving the least of the gap closed, its "
-    "interval resampling that choice (95 % paired bootstrap over the test photos). not run: add it to --attacks.")
+    "interval resampling that choice (95 % paired bootstrap over the test photos). not run: add it to --attacks. "
+    "Subspace rows (--baselines subspace): direct is a fresh attacker on the descriptors recovered from the "
+    "subspaces by subspace.recover; each other recovery is one more attack of their worst case.")
 
 
 def _gap(v: float | None, ci: list[float] | None) -> str:
@@ -69,7 +83,7 @@ def headline_table(results: dict[str, Any]) -> list[list[str]]:
                 worst = (f"{_gap(wc['gap_closed'], wc['ci'])} ({wc['attack']})" if wc.get("gap_closed") is not None
                          else "–")
                 mma = _f(100.0 + x["mma@3_change_pct"] if x.get("mma@3_change_pct") is not None else None, "{:.1f}")
-            label = f"raw {base}" if k == "raw" else f"NinjaDesc λ={x['lambda']:g}"
+            label = _label(base, k, x)
             rows.append([base, label, *cells, worst, mma,
                          _f(100 * x["fpr95"] if x.get("fpr95") is not None else None, "{:.2f}")])
     return rows
@@ -86,10 +100,9 @@ def privacy_table(results: dict[str, Any]) -> list[list[str]]:
             "kponly", "mean-image"]
         for k in order:
             x = r[k]
-            label = {"raw": f"raw {base}", "kponly": "keypoints only", "mean-image": "mean image"}.get(
-                k, f"NinjaDesc λ={x.get('lambda')}")
+            label = _label(base, k, x)
             gap = (f"{_f(x.get('gap_closed_pct'), '{:.0f}')} % {_ci(x.get('gap_closed_ci_pct'), '{:.0f}')}"
-                   if k.startswith("lam_") else "")
+                   if k.startswith(("lam_", "subspace_m")) else "")
             seeds = "–" if k == "mean-image" else str(len(x.get("seeds") or []))
             per_train = [", ".join(f"{s}: {v:.3f}" for s, v in zip(x["train_seeds"], x["ssim_per_train_seed"]))
                          if x.get("train_seeds") else "–"] if several else []
@@ -122,7 +135,7 @@ def utility_table(results: dict[str, Any]) -> list[list[str]]:
         r = b["rows"]
         for k in ["raw", *_lam_keys(r)]:
             x = r[k]
-            label = f"raw {base}" if k == "raw" else f"NinjaDesc λ={x['lambda']}"
+            label = _label(base, k, x)
             pct = "{:.1f}"
             rows.append([base, label,
                          *(_f(100 * x[m] if x.get(m) is not None else None, pct) for m in ("mma@1", "mma@3", "mma@5")),
@@ -144,7 +157,7 @@ def worst_case_table(results: dict[str, Any]) -> list[list[str]] | None:
         r = b["rows"]
         for k in ["raw", *_lam_keys(r)]:
             x = r[k]
-            label = f"raw {base}" if k == "raw" else f"NinjaDesc λ={x['lambda']}"
+            label = _label(base, k, x)
             att = x.get("attacks") or {}
             wc = x.get("worst_case")
             rows.append([base, label, *(_f(att[n]["ssim"]) if n in att else "n/a" for n in names),
@@ -173,7 +186,7 @@ def sfm_table(results: dict[str, Any]) -> list[list[str]] | None:
         for scene, by_key in (b.get("sfm") or {}).items():
             for key, r in by_key.items():
                 s, loc = r["sfm"], r.get("localize")
-                label = f"raw {base}" if key == "raw" else f"NinjaDesc λ={b['rows'][key]['lambda']}"
+                label = _label(base, key, b["rows"][key])
                 pos = s.get("median_position_error_m")
                 if loc:
                     rec = " / ".join(f"{100 * v:.0f} %" for v in loc["recall"].values())
@@ -231,6 +244,14 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
             ax.plot(xs, [p[1]["ssim"] for p in pts], "--", ms=4, color=color, alpha=0.6, label=f"{base}, direct")
         for (name, _, _), x, (y, _) in zip(pts, xs, main):
             ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7, color=color)
+        subs = [x for k, x in r.items() if k.startswith("subspace_m") and x.get("mma@3_change_pct") is not None]
+        if subs:  # the baseline: its own points, not on NinjaDesc's λ line
+            sx = [100.0 + x["mma@3_change_pct"] for x in subs]
+            _errorbar(ax, sx, [_privacy_points(x, matrix) for x in subs], fmt="s", ms=5, color=color, mfc="white",
+                      capsize=2, label=f"{base} lifted to subspaces")
+            for x, xx in zip(subs, sx):
+                ax.annotate(f"m={x['subspace_dim']}", (xx, _privacy_points(x, matrix)[0]), textcoords="offset points",
+                            xytext=(4, -9), fontsize=7, color=color)
         for a in (ax, bx):
             a.axhline(b["floor_ssim"], color=color, ls="--", lw=1, alpha=0.7)
         ax.annotate(f"floor ({b['floor_from']})", (ax.get_xlim()[0], b["floor_ssim"]), fontsize=6, color=color,

@@ -63,6 +63,8 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
              f"| **{_pct(wc.get('gap_closed'))} %**{_ci(wc.get('ci'), '{:.0f}')}"
              f"{worst_attack} "
              f"| **{_pct(_share(ninja), '{:.1f}')} %** | {_pct(_x100(ninja.get('fpr95')), '{:.1f}')} |",
+             *(_baseline_line(rows[k], base) for k in sorted(
+                 (k for k in rows if k.startswith("subspace_m")), key=lambda k: rows[k]["subspace_dim"])),
              f"| the floor: {floor_name} | {floor['ssim']:.3f}{_ci(floor.get('ssim_ci'), '{:.3f}')} | 100 % | 100 % "
              "| – | – |"]
     a = results["config"]["attack"]
@@ -77,8 +79,22 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
             + (" and training seeds" if len(train_seeds) > 1 else "")
             + "; the worst case is each attack at attacker seed "
             f"{results['seed']} against raw's attacker of that seed, its interval resampling which attack is worst. "
-            f"MMA@3 and FPR95 on `{results['sequences']}`.")
+            f"MMA@3 and FPR95 on `{results['sequences']}`."
+            + (" Subspace rows: the attacker first recovers one descriptor per subspace (nearest real descriptor, "
+               "or the densest projection of several), its worst case is over those recoveries; they match with "
+               "the subspace-to-subspace distance." if any(k.startswith("subspace_m") for k in rows) else ""))
     return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def _baseline_line(x: dict[str, Any], base: str) -> str:
+    """A subspace baseline row: the same columns, its worst case over the recoveries."""
+    wc = x.get("worst_case") or {}
+    attack = f" ({wc['attack']})" if wc.get("attack") else ""
+    return (f"| {base.upper() if base == 'sift' else base} lifted to subspaces (m = {x['subspace_dim']}) "
+            f"| {x['ssim']:.3f}{_ci(x.get('ssim_ci'), '{:.3f}')} "
+            f"| {_pct(x.get('gap_closed_pct'))} %{_ci(x.get('gap_closed_ci_pct'), '{:.0f}')} "
+            f"| {_pct(wc.get('gap_closed'))} %{_ci(wc.get('ci'), '{:.0f}')}{attack} "
+            f"| {_pct(_share(x), '{:.1f}')} % | {_pct(_x100(x.get('fpr95')), '{:.1f}')} |")
 
 
 def _x100(v: float | None) -> float | None:

@@ -1,0 +1,134 @@
+"""Packaged models (pretrained:NAME): built from a real tiny bench, checked, used by every command, audited."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from ninjadesc.cli import cli
+from ninjadesc.features.featurefile import read_features
+from ninjadesc.pretrained import sha256
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def models(photo_sets, sequences, tmp_path_factory):
+    """A tiny bench packaged as ``pretrained:tiny`` under a models root (``$NINJADESC_PRETRAINED``)."""
+    tmp = tmp_path_factory.mktemp("pretrained")
+    bench = tmp / "bench"
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--lams", "1.0",
+            "--preset", "tiny", "--set", "joint_stage.lam=1.0", "--out", str(bench)]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    root = tmp / "models"
+    r = CliRunner().invoke(cli, ["package", "--bench", str(bench), "--name", "tiny", "--out", str(root / "tiny"),
+                                 "--fp16", "--test-images", str(photo_sets["test"]), "--licence", "test photos"])
+    assert r.exit_code == 0, r.output
+    old = os.environ.get("NINJADESC_PRETRAINED")
+    os.environ["NINJADESC_PRETRAINED"] = str(root)
+    yield {"root": root, "bench": bench}
+    if old is None:
+        os.environ.pop("NINJADESC_PRETRAINED", None)
+    else:
+        os.environ["NINJADESC_PRETRAINED"] = old
+
+
+def test_package_writes_a_card_with_a_checksum_for_every_file(models):
+    folder = models["root"] / "tiny"
+    card = json.loads((folder / "card.json").read_text())
+    files = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file() and p.name != "card.json")
+    assert sorted(card["files"]) == files
+    assert {"config.yaml", "ninjanet.safetensors", "photos.json", "attackers/raw/attacker.safetensors",
+            "attackers/ninjadesc/attacker.safetensors", "attackers/kponly/attacker.safetensors"} <= set(files)
+    assert all(sha256(folder / f) == h for f, h in card["files"].items())
+    res = json.loads((models["bench"] / "results.json").read_text())
+    rows = res["bases"]["sift"]["rows"]
+    assert card["figures"]["attackers"]["raw"]["ssim"] == rows["raw"]["ssim"]
+    assert card["figures"]["attackers"]["ninjadesc"]["ssim"] == rows["lam_1"]["ssim"]
+    assert card["training"]["photos"] == 6 and card["commands"][0] == res["command"]
+    # float16 only where the measured change is within the tolerance, and the change is recorded
+    for row in ("raw", "ninjadesc", "kponly"):
+        info = json.loads((folder / "attackers" / row / "attacker.json").read_text())
+        assert abs(info["fp16_test_ssim_change"]) < 0.05
+        within = all(abs(json.loads((folder / "attackers" / r / "attacker.json").read_text())["fp16_test_ssim_change"])
+                     <= 0.002 for r in ("raw", "ninjadesc", "kponly"))
+        assert info["stored_as"] == ("float16" if within else "float32")
+    r = CliRunner().invoke(cli, ["info"])
+    assert r.exit_code == 0 and json.loads(r.output)["pretrained"]["pretrained:tiny"]["base"] == "sift"
+
+
+def test_a_damaged_file_or_an_unknown_name_is_refused(models, photo_sets, tmp_path, monkeypatch):
+    other = tmp_path / "models"
+    shutil.copytree(models["root"], other)
+    f = other / "tiny" / "ninjanet.safetensors"
+    data = bytearray(f.read_bytes())
+    data[-1] ^= 0xFF
+    f.write_bytes(bytes(data))
+    monkeypatch.setenv("NINJADESC_PRETRAINED", str(other))
+    r = CliRunner().invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--run", "pretrained:tiny",
+                                 "--out", str(tmp_path / "f.h5")])
+    assert r.exit_code == 2 and "ninjanet.safetensors does not match its checksum" in r.output
+    assert not (tmp_path / "f.h5").exists()
+    r = CliRunner().invoke(cli, ["utility", "--descriptor", "pretrained:nope", "--sequences", str(tmp_path),
+                                 "--out", str(tmp_path / "u")])
+    assert r.exit_code == 2 and "no packaged model 'nope'" in r.output and "tiny" in r.output
+
+
+def test_extract_convert_and_export_take_the_packaged_model(models, photo_sets, tmp_path):
+    imgs = str(photo_sets["test"])
+    assert CliRunner().invoke(cli, ["extract", "--images", imgs, "--base", "sift", "--preset", "tiny",
+                                    "--out", str(tmp_path / "raw.h5")]).exit_code == 0
+    r = CliRunner().invoke(cli, ["extract", "--images", imgs, "--run", "pretrained:tiny", "--preset", "tiny",
+                                 "--precision", "fp32", "--out", str(tmp_path / "nd.h5")])
+    assert r.exit_code == 0, r.output
+    raw, _ = read_features(tmp_path / "raw.h5")
+    nd, attrs = read_features(tmp_path / "nd.h5")
+    for name in raw:
+        d = nd[name].descriptors
+        assert d.shape[1] == 128 and np.allclose(np.linalg.norm(d, axis=1), 1, atol=1e-4)
+        assert not np.allclose(d, raw[name].descriptors, atol=1e-3)  # NinjaDesc, not SIFT
+    r = CliRunner().invoke(cli, ["convert", "--run", "pretrained:tiny", "--features", str(tmp_path / "raw.h5"),
+                                 "--precision", "fp32", "--out", str(tmp_path / "conv.h5")])
+    assert r.exit_code == 0, r.output
+    conv, _ = read_features(tmp_path / "conv.h5")
+    for name in raw:  # the same keypoints, converted: the same NinjaDescs as extracting them
+        assert np.allclose(conv[name].descriptors, nd[name].descriptors, atol=1e-5)
+    r = CliRunner().invoke(cli, ["export", "--run", "pretrained:tiny", "--out", str(tmp_path / "n.onnx")])
+    assert r.exit_code == 0 and (tmp_path / "n.onnx").stat().st_size > 1000, r.output
+
+
+def test_utility_and_attack_take_the_packaged_model(models, photo_sets, sequences, tmp_path):
+    r = CliRunner().invoke(cli, ["utility", "--descriptor", "pretrained:tiny", "--sequences", str(sequences),
+                                 "--preset", "tiny", "--out", str(tmp_path / "u")])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "u" / "metrics.json").read_text())
+    assert m["descriptor"] == "pretrained:tiny" and 0 <= m["mma"]["3"] <= 1
+    r = CliRunner().invoke(cli, ["attack", "--train-images", str(photo_sets["train"]), "--val-images",
+                                 str(photo_sets["val"]), "--test-images", str(photo_sets["test"]), "--descriptor",
+                                 "pretrained:tiny", "--preset", "tiny", "--out", str(tmp_path / "a")])
+    assert r.exit_code == 0, r.output
+    assert 0 < json.loads((tmp_path / "a" / "metrics.json").read_text())["ssim"] < 1
+
+
+def test_audit_on_a_small_folder(models, photo_sets, tmp_path):
+    out = tmp_path / "audit"
+    r = CliRunner().invoke(cli, ["audit", "--images", str(photo_sets["test"]), "--model", "tiny", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    for f in ("reconstructions.png", "metrics.json", "report.html"):
+        assert (out / f).stat().st_size > 300, f
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["n_images"] == 3 and set(m["rows"]) == {"raw", "ninjadesc", "kponly"}
+    # the packaged attackers' figures on these photos are those of the bench's attackers on them:
+    # the test photos here are the bench's test photos
+    res = json.loads((models["bench"] / "results.json").read_text())["bases"]["sift"]["rows"]
+    assert m["rows"]["raw"]["ssim"] == pytest.approx(res["raw"]["ssim"], abs=0.01)
+    assert m["rows"]["ninjadesc"]["ssim"] == pytest.approx(res["lam_1"]["ssim"], abs=0.01)
+    assert len(m["per_image"]["names"]) == len(m["per_image"]["ssim"]["raw"]) == 3
+    assert "may recover more" in m["caveat"] and "may recover more" in r.output
+    r = CliRunner().invoke(cli, ["audit", "--images", str(photo_sets["test"]), "--model", "tiny", "--out", str(out)])
+    assert r.exit_code == 2 and "--overwrite" in r.output
