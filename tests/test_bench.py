@@ -546,11 +546,14 @@ def test_bench_subspace_baseline_rows(photo_sets, sequences, tmp_path):
         assert row["subspace_dim"] == m and row["mma@3"] == util["mma"]["3"]
         assert util["descriptor"] == "subspace:sift" and (folder / "utility" / "config.yaml").is_file()
         assert Config.load(folder / "utility" / "config.yaml").subspace.dim == m
-        cells = {"direct": folder / "attack", "nearest": folder / "attack_nearest"}
+        cells = {n: folder / ("attack" if n == "direct" else f"attack_{n}") for n in ("direct", "nearest", "transfer")}
         measured = {n: json.loads((f / "metrics.json").read_text()) for n, f in cells.items()}
         assert measured["direct"]["recovery"] == "density" and measured["nearest"]["recovery"] == "nearest"
+        assert measured["transfer"]["mode"] == "transfer" and measured["transfer"]["recovery"] == "density"
+        assert measured["transfer"]["raw_attacker"] == str(out / "sift" / "raw" / "attack")
+        assert measured["transfer"]["recovered_cosine"] == measured["direct"]["recovered_cosine"]  # same recovery
         assert measured["direct"]["lifting"]["dim"] == m
-        assert set(row["attacks"]) == {"direct", "nearest"}
+        assert set(row["attacks"]) == {"direct", "nearest", "transfer"}
         worst = max(measured, key=lambda n: measured[n]["ssim"])
         assert row["worst_case"]["attack"] == worst
         floor = res["bases"]["sift"]["floor_ssim"]

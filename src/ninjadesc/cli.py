@@ -379,11 +379,13 @@ def _resolve_spec(spec: str, weights, precision: str | None = None):
 @click.option("--arch", type=click.Choice(["unet", "uresnet"]), default=None,
               help="attacker architecture: unet (the paper's, default: attack.arch) or uresnet (ResNet-50 encoder, "
                    "additive skips; the paper's supplementary)")
-@click.option("--mode", type=click.Choice(["direct", "nn", "oracle", "inverse-mlp", "adaptive"]), default="direct",
-              show_default=True,
-              help="direct: a fresh attacker trained on the descriptor's maps; inverse-mlp: an MLP maps NinjaDesc back "
+@click.option("--mode", type=click.Choice(["direct", "nn", "oracle", "inverse-mlp", "adaptive", "transfer"]),
+              default="direct", show_default=True,
+              help="direct: a fresh attacker trained on the descriptor's maps (subspace:NAME: on the descriptors "
+                   "recovered from the subspaces, subspace.recover); inverse-mlp: an MLP maps NinjaDesc back "
                    "to the base, then the raw attacker; nn: the nearest database NinjaDesc's base descriptor, then "
-                   "the raw attacker; adaptive: fine-tunes the run's co-trained adversary; oracle: the true base "
+                   "the raw attacker; adaptive: fine-tunes the run's co-trained adversary; transfer: the raw attacker "
+                   "on the descriptors as they are (subspace: the recovered ones), no training; oracle: the true base "
                    "descriptor among the k nearest (a diagnostic bound, never a privacy figure)")
 @click.option("--steps", type=click.IntRange(min=0), default=None,
               help="training steps (default: the preset's attack.steps; 0 scores the starting network as it is)")

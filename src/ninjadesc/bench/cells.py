@@ -47,13 +47,15 @@ ATTACKS: dict[str, dict[str, Any]] = {
     "adaptive": {"mode": "adaptive", "needs_run": True},  # fine-tuned from the co-trained Φ
     "inverse-mlp": {"mode": "inverse-mlp", "needs_run": True},  # recover the base, invert it
     "nn": {"mode": "nn", "needs_run": True},  # nearest base descriptor of a database, invert it
+    "transfer": {"mode": "transfer", "needs_run": True},  # raw's attacker on the descriptors as they are
 }
 
 
 # The subspace baseline (``bench --baselines subspace``): the base lifted to affine subspaces of
 # these dimensions (Dusmanu et al., CVPR 2021; the NinjaDesc paper compares m = 2), rows
-# ``subspace_m<m>``. Its attacks are the recoveries: ``attack/`` with the config's
-# (``subspace.recover``) and ``attack_<recovery>/`` with each other one; the worst case is over them.
+# ``subspace_m<m>``. Its attacks: ``attack/``, a fresh attacker on the descriptors the config's
+# recovery (``subspace.recover``) gets back; ``attack_<recovery>/``, the same through each other
+# recovery; ``attack_transfer/``, raw's attacker on the recovered descriptors. The worst case is over them.
 SUBSPACE_DIMS = (2, 4)
 BASELINES = ("subspace",)
 
@@ -226,11 +228,12 @@ class Cells:
         """The subspace baseline's dimensions (none without ``--baselines subspace``)."""
         return list(SUBSPACE_DIMS) if "subspace" in self.baselines else []
 
-    def subspace_recoveries(self) -> list[str]:
-        """The subspace rows' attacks besides ``attack/`` (the config's recovery): every other recovery."""
+    def subspace_attacks(self) -> dict[str, str | None]:
+        """The subspace rows' attacks besides ``attack/``, ``{name: recovery}``: a fresh attacker
+        through each other recovery, and ``transfer`` (raw's attacker, the config's recovery)."""
         from ninjadesc.features.subspace_attacks import RECOVERIES
 
-        return [r for r in RECOVERIES if r != self.cfg.subspace.recover]
+        return {**{r: r for r in RECOVERIES if r != self.cfg.subspace.recover}, "transfer": None}
 
     def subspace_cfg(self, base: str, m: int, recover: str | None = None) -> Config:
         over: dict[str, Any] = {"subspace.dim": m}
@@ -341,10 +344,13 @@ class Cells:
         what = f"attack {spec}" + (f" ({name})" if name != "direct" else "") + (f" (seed {seed})" if seed is not None else "")
         self._cell(folder, what, fn, cfg, sections, expect, self._same_test_photos)
 
-    def subspace_attack(self, base: str, m: int, recover: str | None = None) -> None:
-        """A subspace row's attack: the config's recovery (``attack/``) or ``recover`` (``attack_<recover>/``)."""
-        folder = self.out / base / subspace_row(m) / ("attack" if recover is None else f"attack_{recover}")
+    def subspace_attack(self, base: str, m: int, name: str | None = None) -> None:
+        """A subspace row's attack: ``attack/`` (None), or one of :meth:`subspace_attacks` in ``attack_<name>/``."""
+        folder = self.out / base / subspace_row(m) / ("attack" if name is None else f"attack_{name}")
+        recover = self.subspace_attacks()[name] if name is not None else None
+        transfer = name == "transfer"
         self.attack(f"subspace:{base}", self.weights.get(base), folder, self.floor_of(base),
+                    name="transfer" if transfer else "direct", raw_attack=self.raw_direct(base) if transfer else None,
                     cfg=self.subspace_cfg(base, m, recover))
 
     def subspace_utility(self, base: str, m: int) -> None:

@@ -65,8 +65,9 @@ def plan(b: Cells) -> list[Task]:
         for m in b.subspace_dims():
             row = key(subspace_row(m))
             tasks.append(Task(f"{row}/utility", "cell", ("subspace-utility", base, m), priority=4))
-            tasks += [Task(f"{row}/{'attack' if r is None else f'attack_{r}'}", "cell", ("subspace-attack", base, m, r),
-                           floor, 3) for r in (None, *b.subspace_recoveries())]
+            tasks.append(Task(f"{row}/attack", "cell", ("subspace-attack", base, m, None), floor, 3))
+            tasks += [Task(f"{row}/attack_{n}", "cell", ("subspace-attack", base, m, n), floor + (raw_direct,), 5)
+                      for n in b.subspace_attacks()]
         for scene in b.sfm_scenes:
             kinds = ("sfm", "localize") if (scene / "gt_cameras").is_dir() else ("sfm",)
             for row, after in (("raw", ()), *((lam_name(lam), trained[lam]) for lam in b.lams)):

@@ -88,7 +88,7 @@ def collect(b: Cells) -> dict[str, Any]:
         for m in b.subspace_dims():
             folder = root / subspace_row(m)
             sub[m] = {"attack": direct(folder, [s0]), "utility": read_json(folder / "utility" / "metrics.json"),
-                      "matrix": {r: photos.load(folder / f"attack_{r}") for r in b.subspace_recoveries()}}
+                      "matrix": {n: photos.load(folder / f"attack_{n}") for n in b.subspace_attacks()}}
         if sub:
             per_base[base]["subspace"] = sub
         if b.sfm_scenes:

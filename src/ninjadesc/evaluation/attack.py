@@ -23,7 +23,10 @@ Modes (``--mode``):
   followed by the raw-descriptor attacker;
 - ``adaptive``     for a NinjaDesc run: start from the run's co-trained adversary Φ (what a leaked
   model or a white-box attacker has; its architecture) and fine-tune it on the final NinjaDesc of
-  the attacker's photos with the same step budget as a fresh attacker.
+  the attacker's photos with the same step budget as a fresh attacker;
+- ``transfer``     no training on the descriptors under test: the raw-descriptor attacker (``--raw-attack``,
+  or trained now) inverts them as they are — for ``subspace:NAME`` the recovered descriptors, which
+  live in the base descriptor's space (for a run: NinjaDesc fed to raw's attacker, a diagnostic).
 """
 
 from __future__ import annotations
@@ -52,7 +55,7 @@ from ninjadesc.utils import NinjaError, amp_dtype, environment, make_generator, 
 
 log = logging.getLogger("ninjadesc")
 
-MODES = ("direct", "nn", "oracle", "inverse-mlp", "adaptive")
+MODES = ("direct", "nn", "oracle", "inverse-mlp", "adaptive", "transfer")
 
 
 def co_trained_adversary(run: Path, budget: InversionBudget) -> tuple[nn.Module, InversionBudget]:
@@ -278,24 +281,27 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
             save_weights(out / "attacker.safetensors", {"phi": phi}, prov)
         pred = predict(phi, te, budget.batch, dev, amp_dtype(cfg.runtime.amp, dev))
         columns = [(descriptor.label, pred)]
+    elif mode == "transfer":
+        if descriptor.kind not in ("subspace", "run") or descriptor.base is None:
+            raise NinjaError(f"--mode transfer feeds descriptors in a base's space to its raw attacker: a lifted "
+                             f"descriptor (subspace:NAME) or a run; got {descriptor.spec}")
+        raw = Descriptor(f"raw:{descriptor.base.name}", "raw", base=descriptor.base)
+        phi_raw = raw_attacker(cfg, raw, budget, train_images, val_images, out, d, seed, resume, cache_dir, skip_bad,
+                               raw_attack)
+        if descriptor.kind == "subspace":
+            meta.update(descriptor.prepare_recovery(cfg, train_images, test_images, cache_dir, skip_bad, dev))
+        te = descriptor.samples(test_images, cfg, False, cache_dir, skip_bad, "test")
+        if descriptor.kind == "subspace":
+            meta.update(recovered_cosine(te, raw.samples(test_images, cfg, False, cache_dir, skip_bad, "test")))
+        meta["raw_attacker"] = str(raw_attack) if raw_attack is not None else str(out / "raw_attacker")
+        pred = predict(phi_raw, te, budget.batch, dev, amp_dtype(cfg.runtime.amp, dev))
+        columns = [(f"{descriptor.label} → raw attacker", pred)]
     else:
         if descriptor.kind != "run":
             raise NinjaError(f"--mode {mode} attacks a trained NinjaDesc run; got {descriptor.spec}")
         raw = Descriptor(f"raw:{descriptor.base.name}", "raw", base=descriptor.base)
-        # The raw-descriptor attacker: reuse a finished raw attack, or train one now (same budget,
-        # same seeded initial weights as a direct raw attack).
-        torch.manual_seed(seed)
-        phi_raw = build_inversion(budget.arch, 128, budget.widths, cfg.inversion.pretrained, cfg.inversion.weights)
-        prov = provenance(raw, cfg, train_images, val_images, budget)
-        if raw_attack is not None:
-            file = Path(raw_attack) / "attacker.safetensors"
-            check_provenance(file, load_weights(file, {"phi": phi_raw}), prov)
-            phi_raw = to_channels_last(phi_raw.to(dev)).eval()
-        else:
-            tr = raw.samples(train_images, cfg, flips, cache_dir, skip_bad, "train")
-            va = raw.samples(val_images, cfg, False, cache_dir, skip_bad, "val")
-            phi_raw, _ = train_inversion(tr, va, cfg, budget, out / "raw_attacker", d, seed, "attack", resume,
-                                         prov, phi=phi_raw)
+        phi_raw = raw_attacker(cfg, raw, budget, train_images, val_images, out, d, seed, resume, cache_dir, skip_bad,
+                               raw_attack)
         db_base, db_ninja = _database(descriptor, train_images, cfg, cache_dir, skip_bad, flips)
         te_base = raw.samples(test_images, cfg, False, cache_dir, skip_bad, "test")
         true_base = te_base.desc[te_base.valid]
@@ -356,6 +362,25 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
                 cfg.attack.n_figure)
         write_json(out / "metrics.json", metrics)
     return metrics
+
+
+def raw_attacker(cfg: Config, raw: Descriptor, budget: InversionBudget, train_images: ImageSet,
+                 val_images: ImageSet, out: Path, d: DistInfo, seed: int, resume: bool, cache_dir, skip_bad: bool,
+                 raw_attack: Path | None) -> nn.Module:
+    """The raw-descriptor attacker the recovery modes invert with: a finished raw attack's
+    (``raw_attack``, its provenance checked against this attack's), or one trained now in
+    ``out/raw_attacker`` (same budget, same seeded initial weights as a direct raw attack)."""
+    torch.manual_seed(seed)
+    phi_raw = build_inversion(budget.arch, 128, budget.widths, cfg.inversion.pretrained, cfg.inversion.weights)
+    prov = provenance(raw, cfg, train_images, val_images, budget)
+    if raw_attack is not None:
+        file = Path(raw_attack) / "attacker.safetensors"
+        check_provenance(file, load_weights(file, {"phi": phi_raw}), prov)
+        return to_channels_last(phi_raw.to(d.device)).eval()
+    tr = raw.samples(train_images, cfg, cfg.images.flip, cache_dir, skip_bad, "train")
+    va = raw.samples(val_images, cfg, False, cache_dir, skip_bad, "val")
+    phi_raw, _ = train_inversion(tr, va, cfg, budget, out / "raw_attacker", d, seed, "attack", resume, prov, phi=phi_raw)
+    return phi_raw
 
 
 def recovered_cosine(recovered: SampleSet, true: SampleSet) -> dict[str, Any]:
