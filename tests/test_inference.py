@@ -427,6 +427,12 @@ def test_training_throughput_times_the_joint_step_the_preset_trains():
     assert r["joint_image_batch"] == 3 and r["joint_patch_batch"] == 64
     report = format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1}, "training": r})
     assert "with Ψ's step" in report and "utility projection" in report
+    # where the step's time goes: three parts that add up, each timed (Ψ's only where there is one)
+    share = r["joint_step_share"]
+    assert set(share) == {"theta_step", "phi_steps", "psi_step"} and sum(share.values()) == pytest.approx(1)
+    assert min(share.values()) > 0 and "one joint step" in report
+    jc = get_preset("tiny").with_overrides(cpu_joint).joint_stage
+    assert r["stage3_estimate_s"] == pytest.approx(r["joint_step_s"] * jc.epochs * jc.steps_per_epoch)
 
     for ratio, lam, with_psi in ((0.3, 1.0, True), (0.0, 1.0, False), (0.3, 0.0, False)):
         cfg = get_preset("tiny").with_overrides({"joint_stage.inverse_ratio": ratio, "joint_stage.lam": lam})

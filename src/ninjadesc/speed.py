@@ -283,23 +283,38 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     joint_batches = [maps(jc.image_batch) for _ in range(jc.phi_steps)]
     theta = MultiForward(ninja)
     last: dict[str, float] = {}
+    parts = {"theta_step": 0.0, "phi_steps": 0.0, "psi_step": 0.0}  # seconds, over every timed call
 
     def joint_steps():
         for _ in range(steps):
+            t = time.perf_counter()
             last.update(theta_step(ninja, theta, phi, opt_t, lam, pa, pp, joint_batches[0], recon, s, theta_amp,
                                    psi, mu, terms=terms, project=bool(jc.utility_projection),
                                    floor=jc.projection_floor))
+            t1 = time.perf_counter()
             for b in joint_batches:
                 phi_step(ninja, phi, phi, opt_phi, b, recon, s, amp)
+            t2 = time.perf_counter()
             if psi is not None:
                 psi_step(ninja, psi, opt_psi, joint_batches[0])
+            t3 = time.perf_counter()
+            parts["theta_step"] += t1 - t
+            parts["phi_steps"] += t2 - t1
+            parts["psi_step"] += t3 - t2
 
     att = _rate(timeit(attacker_steps, repeats, budget_s=row_s), steps * cfg.attack.batch)
     joint = _rate(timeit(joint_steps, repeats, budget_s=row_s), steps * jc.image_batch)
+    total = sum(parts.values())
+    # where a joint step's time goes (warm-up included): the Θ-step (its pass through Φ and Ψ, the
+    # projection), the Φ-steps, the Ψ-step
+    share = {k: v / total for k, v in parts.items()} if total > 0 else {}
+    joint_step_s = jc.image_batch / joint["per_s"]
     return {"amp": str(amp).replace("torch.", "") if amp else "fp32", "batch": cfg.attack.batch, "map_size": s,
             "joint_image_batch": jc.image_batch, "joint_patch_batch": jc.patch_batch, "joint_phi_steps": jc.phi_steps,
             "attacker_images_per_s": att, "joint_images_per_s": joint, "joint_with_inverse_adversary": psi is not None,
-            "joint_theta_step_amp": theta_amp is not None,
+            "joint_theta_step_amp": theta_amp is not None, "joint_step_s": joint_step_s, "joint_step_share": share,
+            # the cpu preset's stage 3 at this rate: epochs × steps_per_epoch joint steps
+            "stage3_estimate_s": joint_step_s * jc.epochs * jc.steps_per_epoch,
             # what the last timed Θ-step did: its diagnostics exist only where it projected
             "joint_utility_projection": "projected" in last, "joint_theta_step_log": dict(last)}
 
@@ -396,6 +411,10 @@ def format_report(res: dict[str, Any]) -> str:
                   + (" (utility projection)" if t.get("joint_utility_projection") else "")
                   + (" (the Θ-step's pass through Φ in fp32)"
                      if t["amp"] != "fp32" and t.get("joint_theta_step_amp") is False else "")]
+        if t.get("joint_step_share"):
+            lines.append(f"  one joint step {t['joint_step_s']:.2f} s: " + ", ".join(
+                f"{k.replace('_', ' ')} {100 * v:.0f} %" for k, v in t["joint_step_share"].items())
+                + f"; stage 3 at this rate {t['stage3_estimate_s'] / 3600:.2f} h")
     if "convert" in res:
         c = res["convert"]
         lines += ["", f"convert, generated file of {c['fp32']['descriptors']} descriptors in {c['fp32']['images']} "
