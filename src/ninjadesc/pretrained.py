@@ -66,7 +66,13 @@ def verify(folder: Path) -> dict[str, Any]:
     if not card_file.is_file():
         raise NinjaError(f"{folder} is not a packaged model (no {CARD})")
     card = read_json(card_file)
-    for rel, want in (card.get("files") or {}).items():
+    files = card.get("files") or {}
+    unlisted = [rel for rel in (*RUN_FILES, *(f"attackers/{r}/attacker.safetensors" for r in ATTACKER_ROWS))
+                if (folder / rel).exists() and rel not in files]
+    if not files or unlisted:
+        raise NinjaError(f"packaged model {folder.name}: its card lists no checksum for "
+                         f"{unlisted[0] if unlisted else 'any file'}; rebuild it with `ninjadesc package`")
+    for rel, want in files.items():
         f = folder / rel
         if not f.is_file():
             raise NinjaError(f"packaged model {folder.name}: {rel} is missing; reinstall ninjadesc "
