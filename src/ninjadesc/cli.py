@@ -340,7 +340,7 @@ def demo(out, preset, overrides, crops_per_photo) -> None:
 
 
 # --------------------------------------------------------------------------- evaluation
-@cli.command(epilog=example('ninjadesc utility --sequences data/sequences --descriptor runs/sift_l10 --compare raw:sift --out utility/'), short_help='Matching utility: MMA, HPatches tasks, FPR95.')
+@cli.command(epilog=example('ninjadesc utility --sequences data/sequences --descriptor runs/sift_l10 --compare raw:sift --out utility/', 'ninjadesc utility --sequences data/homography-pairs --sequences hard_pairs/ --scenes data/sfm --descriptor raw:sift --out utility_val/'), short_help='Matching utility: MMA, HPatches, FPR95, pose AUC.')
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences (a folder of sequence folders, or one sequence; repeatable)")
 @click.option("--descriptor", "spec", required=True, help="raw:NAME | RUN folder | file:PATH.h5")
@@ -349,17 +349,24 @@ def demo(out, preset, overrides, crops_per_photo) -> None:
               "via raw:NAME@FILE)")
 @click.option("--hpatches", type=click.Path(file_okay=False), default=None, help="a real hpatches-release folder")
 @click.option("--phototour", default=None, help="ROOT:NAME for FPR95 on PhotoTour test pairs")
+@click.option("--scenes", multiple=True, type=click.Path(file_okay=False),
+              help="multi-view scenes with ground-truth cameras (a scene with images and gt_cameras/, or a folder of "
+                   "them; repeatable): adds the epipolar precision at 1-5 px and the relative-pose AUC at 5/10/20 deg")
+@click.option("--scene-window", type=click.IntRange(min=0), default=None,
+              help="--scenes pairs: images within this many places in name order [default: 3; 0: every pair]")
 @click.option("--out", required=True, type=click.Path(file_okay=False),
               help="folder for metrics.json, utility.md and mma.png")
 @PRECISION_OPTION
 @config_options(set_example="keypoints.match_max_keypoints=4000")
-def utility(sequences, spec, weights, compare, hpatches, phototour, out, precision, cache, cfg: Config) -> None:
+def utility(sequences, spec, weights, compare, hpatches, phototour, scenes, scene_window, out, precision, cache,
+            cfg: Config) -> None:
     """Matching utility: MMA on homography sequences (D2-Net protocol), HPatches patch tasks and FPR95,
-    as docs/protocols.md defines them."""
+    and with --scenes the epipolar precision and pose AUC of real image pairs, as docs/protocols.md
+    defines them."""
     from ninjadesc.evaluation.utility import main
 
     ds = [_resolve_spec(spec, weights, precision)] + [_resolve_spec(c, None, precision) for c in compare]
-    r = main(cfg, list(sequences), ds, out, hpatches, phototour)
+    r = main(cfg, list(sequences), ds, out, hpatches, phototour, list(scenes), scene_window)
     click.echo(r["table"], nl=False)
 
 
@@ -455,6 +462,23 @@ def hpatches_generate(sequences, out, no_jitter, cache, cfg: Config) -> None:
     seqs = generate_hpatches(read_sequences(sequences), cfg, seed=cfg.runtime.seed, jitter=not no_jitter)
     write_hpatches(seqs, out)
     click.echo(f"wrote {len(seqs)} sequences ({sum(len(s) for s in seqs)} reference patches) to {out}")
+
+
+@cli.command("hard-pairs", epilog=example('ninjadesc hard-pairs --images photos/val --out hard_pairs/ --n-per-image 2', 'ninjadesc utility --sequences hard_pairs/ --descriptor raw:sift --out utility_hard/'), short_help='Hard homography pairs from photos.')
+@click.option("--images", required=True, type=click.Path(file_okay=False),
+              help="folder of photos (e.g. the validation photos; never the test photos)")
+@click.option("--out", required=True, type=click.Path(file_okay=False),
+              help="new folder for the sequences (one v_hard_<photo> per photo, HPatches layout) and hard_pairs.json")
+@click.option("--n-per-image", type=click.IntRange(min=1), default=2, show_default=True,
+              help="warped copies (pairs with the photo) per photo")
+@click.option("--seed", type=int, default=0, show_default=True, help="seed of the random homographies")
+def hard_pairs(images, out, n_per_image, seed) -> None:
+    """Warp each photo by seeded random homographies with large rotation (±180°), scale (½ to 2×) and
+    perspective (corners moved up to 15 % of the frame), in the layout `utility --sequences` reads."""
+    from ninjadesc.data.hard_pairs import generate_hard_pairs
+
+    s = generate_hard_pairs(images, out, n_per_image, seed)
+    click.echo(f"wrote {s['n_sequences']} sequences ({s['n_pairs']} pairs) to {out}")
 
 
 def _name_files(option: str, items: tuple[str, ...] | list[str]) -> dict[str, str]:

@@ -3,7 +3,10 @@
 For each descriptor under test: homography matching (MMA at 1…10 px, overall / ``i_`` / ``v_``),
 the HPatches patch tasks (verification / matching / retrieval mAP; on the real ``hpatches-release``
 patches when given, otherwise on patches generated from the sequences), and FPR95 on labelled
-pairs (PhotoTour test pairs when given, otherwise pairs cut from the sequences).
+pairs (PhotoTour test pairs when given, otherwise pairs cut from the sequences). With scenes that
+have ground-truth cameras (``--scenes``), also the epipolar precision at 1…5 px and the
+relative-pose AUC at 5/10/20° of real multi-view pairs (:mod:`ninjadesc.evaluation.epipolar`),
+under the key ``epipolar``.
 
 FPR95 pairs cut from sequences: one positive per DoG frame of image 1 and its projection in
 image k, and one negative per positive — half of them from the same sequence at least 32 px from
@@ -43,7 +46,10 @@ class UtilityData:
     """The evaluation data, built once and shared by every descriptor compared."""
 
     def __init__(self, cfg: Config, sequences: str | Path | list[str | Path], hpatches: str | Path | None = None,
-                 phototour: str | None = None, seed: int = 0):
+                 phototour: str | None = None, seed: int = 0, scenes: list[str | Path] | None = None,
+                 scene_window: int | None = None):
+        from ninjadesc.evaluation.epipolar import WINDOW, read_scenes
+
         self.cfg = cfg
         self.seed = seed
         roots = [sequences] if isinstance(sequences, (str, Path)) else list(sequences)
@@ -55,6 +61,8 @@ class UtilityData:
         self._pairs = None
         self.hpatches = hpatches
         self.phototour = phototour
+        self.scenes = read_scenes(list(scenes)) if scenes else []
+        self.scene_window = WINDOW if scene_window is None else scene_window
 
     @property
     def hp(self):
@@ -89,6 +97,10 @@ def evaluate_utility(d: Descriptor, data: UtilityData) -> dict[str, Any]:
     cfg = data.cfg
     m: dict[str, Any] = {"protocol": PROTOCOL_VERSION, "descriptor": d.spec, "label": d.label, "preset": cfg.preset}
     m.update(evaluate_mma(d, data.sequences, cfg))
+    if data.scenes:
+        from ninjadesc.evaluation.epipolar import evaluate_epipolar
+
+        m["epipolar"] = evaluate_epipolar(d, data.scenes, cfg, data.scene_window)
     for k in PATCH_KEYS:
         m[k] = None
     skipped: dict[str, str] = {}
@@ -140,10 +152,14 @@ def _fpr95(d: Descriptor, data: UtilityData) -> dict[str, Any]:
 
 def table(rows: list[dict[str, Any]]) -> str:
     """A Markdown table of the headline utility numbers: MMA (%), mean keypoints, mutual matches and
-    the matches correct at ``BREAKDOWN_PX`` per pair, hubness (k-occurrence skewness), mAPs and FPR95 (%)."""
+    the matches correct at ``BREAKDOWN_PX`` per pair, hubness (k-occurrence skewness), mAPs and FPR95 (%);
+    where a row has scenes, also the epipolar precision at 1 / 3 / 5 px and the pose AUC at 5 / 10 / 20° (%)."""
+    multiview = any(r.get("epipolar") for r in rows)
     head = ("| descriptor | MMA@1 | MMA@3 | MMA@5 | MMA@3 i | MMA@3 v | kpts | matches | correct | hubness | "
             "verif. mAP | match. mAP | retr. mAP | FPR95 |")
-    lines = [head, "|" + "---|" * 14]
+    if multiview:
+        head += " EP@1 | EP@3 | EP@5 | AUC@5° | AUC@10° | AUC@20° |"
+    lines = [head, "|" + "---|" * (20 if multiview else 14)]
 
     def f(v: Any, pct: bool = True, digits: int = 0) -> str:
         if v is None:
@@ -158,15 +174,21 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"{f(r['mean_matches'], False)} | {f(r.get('mean_correct'), False, 1)} | {f(r.get('hubness'), False, 2)} | "
             f"{f(r['verification_map'])} | {f(r['matching_map'])} | "
             f"{f(r['retrieval_map'])} | {f(r['fpr95'])} |")
+        if multiview:
+            ep = r.get("epipolar") or {}
+            prec, auc = ep.get("epipolar_precision") or {}, ep.get("pose_auc") or {}
+            lines[-1] += "".join(f" {f(prec.get(t))} |" for t in ("1", "3", "5"))
+            lines[-1] += "".join(f" {f(auc.get(t))} |" for t in ("5", "10", "20"))
     return "\n".join(lines) + "\n"
 
 
 def main(cfg: Config, sequences: str | Path | list[str | Path], descriptors: list[Descriptor], out: str | Path,
-         hpatches: str | Path | None = None, phototour: str | None = None) -> dict[str, Any]:
+         hpatches: str | Path | None = None, phototour: str | None = None,
+         scenes: list[str | Path] | None = None, scene_window: int | None = None) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg.save(out / "config.yaml")
-    data = UtilityData(cfg, sequences, hpatches, phototour, cfg.runtime.seed)
+    data = UtilityData(cfg, sequences, hpatches, phototour, cfg.runtime.seed, scenes, scene_window)
     rows = [evaluate_utility(d, data) for d in descriptors]
     series = {}
     for r in rows:
@@ -178,7 +200,7 @@ def main(cfg: Config, sequences: str | Path | list[str | Path], descriptors: lis
     md = table(rows)
     (out / "utility.md").write_text(md)
     metrics = {**rows[0], "sequences": data.sequences_dir, "n_sequences": len(data.sequences),
-               "environment": environment()}
+               "scenes": [str(s) for s in scenes or []], "environment": environment()}
     if len(rows) > 1:
         metrics["compare"] = rows[1:]
     write_json(out / "metrics.json", metrics)
