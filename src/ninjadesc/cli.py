@@ -717,7 +717,7 @@ def audit(images, model, out, overwrite, skip_bad_images, cache) -> None:
     click.echo(format_audit(run_audit(_image_set(images), o, model, cache, skip_bad_images)), nl=False)
 
 
-@cli.command(epilog=example('ninjadesc package --bench bench/ --out my_models/sift --fp16 --test-images photos/test'), short_help='Package a bench\'s default run and attackers as pretrained:NAME.')
+@cli.command(epilog=example('ninjadesc package --bench bench/ --out my_models/sift --fp16 --test-images photos/test'), short_help='Package a bench run as pretrained:NAME.')
 @click.option("--bench", required=True, type=click.Path(file_okay=False, exists=True), help="a finished bench folder")
 @click.option("--base", default="sift", show_default=True, help="which base of the bench")
 @click.option("--name", default=None, help="the model's name in pretrained:NAME (default: the base)")
