@@ -51,7 +51,8 @@ HEADLINE_NOTE = (
     "than keypoint positions alone. direct: a fresh attacker trained from scratch (the mean over the attacker "
     "seeds, interval over photos and training seeds); every other attack at the config's attacker seed, paired "
     "per photo with raw's attacker of that seed; worst case: the attack leaving the least of the gap closed, its "
-    "interval resampling that choice (95 % paired bootstrap over the test photos). not run: add it to --attacks. "
+    "interval resampling that choice (95 % paired bootstrap over the test photos). not run: add it to --attacks; "
+    "n/a: the attack does not apply to the row. "
     "Subspace rows (--baselines subspace): direct is a fresh attacker on the descriptors recovered from the "
     "subspaces by subspace.recover; each other recovery is one more attack of their worst case.")
 
@@ -79,7 +80,8 @@ def headline_table(results: dict[str, Any]) -> list[list[str]]:
                 mma = "100.0"
             else:
                 cells = [_gap(x.get("gap_closed_pct"), x.get("gap_closed_ci_pct")) if n == "direct" else
-                         _gap(att[n]["gap_closed"], att[n]["ci"]) if n in att else "not run" for n in names]
+                         _gap(att[n]["gap_closed"], att[n]["ci"]) if n in att else
+                         "not run" if k.startswith("lam_") else "n/a" for n in names]  # n/a: not an attack of this row
                 worst = (f"{_gap(wc['gap_closed'], wc['ci'])} ({wc['attack']})" if wc.get("gap_closed") is not None
                          else "–")
                 mma = _f(100.0 + x["mma@3_change_pct"] if x.get("mma@3_change_pct") is not None else None, "{:.1f}")

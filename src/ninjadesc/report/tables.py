@@ -80,9 +80,10 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
             + "; the worst case is each attack at attacker seed "
             f"{results['seed']} against raw's attacker of that seed, its interval resampling which attack is worst. "
             f"MMA@3 and FPR95 on `{results['sequences']}`."
-            + (" Subspace rows: the attacker first recovers one descriptor per subspace (nearest real descriptor, "
-               "or the densest projection of several), its worst case is over those recoveries; they match with "
-               "the subspace-to-subspace distance." if any(k.startswith("subspace_m") for k in rows) else ""))
+            + (" Subspace rows match with the subspace-to-subspace distance; their attacker first recovers one "
+               "descriptor per subspace (the nearest real descriptor, or the densest projection of several), and "
+               "their worst case is over a fresh attacker after each recovery and raw's attacker on the recovered "
+               "descriptors." if any(k.startswith("subspace_m") for k in rows) else ""))
     return "\n".join(lines) + "\n\n" + note + "\n"
 
 
