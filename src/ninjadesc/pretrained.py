@@ -243,6 +243,7 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
         attackers[row] = info
     photos = read_json(run / "photos.json")
     from ninjadesc.config import Config
+    from ninjadesc.data.images import fingerprint_of
 
     cfg = Config.load(run / "config.yaml")
     r = rows[f"lam_{lam:g}"]
@@ -261,7 +262,7 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
         "name": name, "base": base, "lambda": lam, "preset": cfg.preset,
         "recipe": f"the `{cfg.preset}` preset's default recipe, λ = {lam:g}",
         "training": {"photos": len(train), "validation_photos": len(photos.get("val") or {}),
-                     "fingerprint": hashlib.sha1("".join(sorted(train)).encode()).hexdigest()[:16],
+                     "fingerprint": fingerprint_of(train),  # = ImageSet.fingerprint() of those photos
                      "licence": licence},
         "figures": figures, "bench": {"command": res.get("command"), "environment": res.get("environment")},
         "commands": [c for c in [res.get("command"), *(commands or [])] if c],

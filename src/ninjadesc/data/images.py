@@ -152,6 +152,11 @@ def downsample_to(img: torch.Tensor, side: int) -> torch.Tensor:
 RUN_PHOTOS = "photos.json"  # in a training run folder: {"train"|"val": {content SHA-1: name}}
 
 
+def fingerprint_of(content_hashes) -> str:
+    """One digest of a set of photos' content SHA-1s, independent of their order (and file names)."""
+    return hashlib.sha1("".join(sorted(content_hashes)).encode()).hexdigest()[:16]
+
+
 @dataclass
 class ImageSet:
     """Named images of one split: names are paths relative to the folder they came from."""
@@ -179,7 +184,7 @@ class ImageSet:
     def fingerprint(self) -> str:
         """One digest of the set's content, independent of file names and order: two folders holding
         the same photos have the same fingerprint."""
-        return hashlib.sha1("".join(sorted(self.content_hashes())).encode()).hexdigest()[:16]
+        return fingerprint_of(self.content_hashes())
 
 
 def image_set(folder: str | Path) -> ImageSet:
