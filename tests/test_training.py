@@ -503,6 +503,63 @@ def test_probe_logs_a_fresh_inverse_beside_psi_and_leaves_training_alone(data, t
     assert probes[-1] == pytest.approx(want, rel=1e-5)
 
 
+def test_psi_steps_let_psi_keep_up_and_resume_exactly(data, tmp_path, monkeypatch):
+    """``joint_stage.psi_steps`` = k: k − 1 further Ψ-steps per Θ-step on random batches of training
+    keypoints; they fit Ψ to the current Θ, are drawn per step (a resumed run repeats them) and
+    enter the resume settings only when k ≠ 1 (checkpoints from before the option still resume)."""
+    from ninjadesc import engine
+    from ninjadesc.models.inverse import InverseMLP, inverse_error
+    from ninjadesc.training.stages import joint_resume_metadata, psi_pool_steps
+    from ninjadesc.utils import make_generator
+
+    torch.manual_seed(0)
+    ninja, psi = NinjaNet.from_conf(data.cfg.ninja), InverseMLP(128)
+    pool = data.train.desc[data.train.valid]
+    with torch.no_grad():
+        enc = ninja.eval()(pool)
+    err = lambda: float(inverse_error(psi.eval()(enc), pool).detach())  # noqa: E731
+    before = err()
+    opt = torch.optim.Adam(psi.parameters(), lr=1e-3)
+    psi_pool_steps(ninja, psi, opt, pool, 0, make_generator(0, "x"))
+    assert err() == before  # none: untouched
+    psi_pool_steps(ninja, psi, opt, pool, 60, make_generator(0, "x"))
+    assert err() < 0.7 * before  # they fit Ψ to Θ′
+
+    assert "psi_steps" not in joint_resume_metadata(data.cfg)
+    cfg = data.cfg.with_overrides({"joint_stage.epochs": 2, "joint_stage.steps_per_epoch": 2,
+                                   "joint_stage.inverse_ratio": 1.0, "attack.inverse_mlp_steps": 20,
+                                   "joint_stage.psi_steps": 3})
+    assert joint_resume_metadata(cfg)["psi_steps"] == 3
+
+    def run(c, folder, resume=False):
+        torch.manual_seed(0)
+        n = NinjaNet.from_conf(c.ninja)
+        r = stage_joint(n, build_inversion("unet", 128, c.inversion.widths), 1.0, data.pairs, data.val_pairs,
+                        data.train, data.val, c, folder, DistInfo(), resume=resume, recon=data.recon)
+        return r, _params(n)
+
+    one, w_one = run(cfg.with_overrides({"joint_stage.psi_steps": 1}), tmp_path / "one")
+    full, w_full = run(cfg, tmp_path / "full")
+    assert not _same(w_one, w_full)  # a stronger Ψ changes what Θ climbs
+    real_barrier, calls = engine.barrier, {"n": 0}
+
+    def crash_after_first_epoch(d):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyboardInterrupt
+        real_barrier(d)
+
+    monkeypatch.setattr(engine, "barrier", crash_after_first_epoch)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, tmp_path / "resumed")
+    monkeypatch.setattr(engine, "barrier", real_barrier)
+    resumed, w_resumed = run(cfg, tmp_path / "resumed", resume=True)
+    assert _same(w_full, w_resumed)
+    assert [r["val_inverse"] for r in resumed["history"]] == [r["val_inverse"] for r in full["history"]]
+    with pytest.raises(NinjaError, match="psi_steps"):
+        run(cfg.with_overrides({"joint_stage.psi_steps": 0}), tmp_path / "bad")
+
+
 def test_inverse_ratio_is_relative_to_lambda(data, tmp_path, monkeypatch):
     """μ scales with λ: the Θ-step weighs Ψ's error by λ·μ, and λ = 0 trains no Ψ at all (no fit, no Ψ
     in the checkpoint or the logs), so λ stays the one privacy knob."""

@@ -162,6 +162,10 @@ class JointStageConf:
     # (NinjaDesc → base descriptor, the ``inverse-mlp`` attack's MLP): L_util − λ·(L_recon + μ·L_inv).
     # Relative to λ, so λ stays the one privacy knob; 0: no Ψ
     inverse_ratio: float = 0.0
+    # Ψ-steps per Θ-step: the first on the Θ-step's image batch, the others on random batches of
+    # training keypoints as the inverse-mlp attack draws them. Θ climbs Ψ's error at every step, so
+    # one Ψ-step lets Ψ fall behind a freshly fitted inverse
+    psi_steps: int = 1
     # every this many epochs a probe: a fresh learned inverse (the inverse-mlp attack's regressor
     # and budget) fitted from scratch to the current Θ; its validation error is logged beside Ψ's
     # (`probe_inverse` against `inverse`), to tell whether the co-trained Ψ keeps up (0: off)

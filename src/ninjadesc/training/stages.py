@@ -44,11 +44,11 @@ from ninjadesc.features.samples import SampleSet
 from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
 from ninjadesc.losses import ReconstructionLoss, UtilityTerms, utility_loss
-from ninjadesc.models.inverse import INVERSE_LR, InverseMLP, fit_inverse, inverse_error
+from ninjadesc.models.inverse import INVERSE_BATCH, INVERSE_LR, InverseMLP, fit_inverse, inverse_error
 from ninjadesc.models.inversion import apply_inversion, build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, pair_sources
-from ninjadesc.utils import NinjaError, amp_dtype, autocast, progress, stable_int
+from ninjadesc.utils import NinjaError, amp_dtype, autocast, make_generator, progress, stable_int
 
 log = logging.getLogger("ninjadesc")
 PAIR_STREAM = "pairs"  # the patch-pair order depends on (seed, epoch) only, in stage 1 and stage 3
@@ -350,9 +350,25 @@ def probe_inverse(ninja: NinjaNet, train, enc_val: torch.Tensor, base_val: torch
 
 def psi_step(ninja: NinjaNet, psi: nn.Module, opt: torch.optim.Optimizer, batch: dict[str, torch.Tensor]) -> float:
     """(iii) One Ψ-step: minimise ``L_inv(batch; Θ′, Ψ)`` with Θ′ (eval mode) detached."""
-    enc = encode_valid(ninja, batch)
+    return _fit_step(psi, opt, encode_valid(ninja, batch), batch["desc"][batch["valid"]])
+
+
+def psi_pool_steps(ninja: NinjaNet, psi: nn.Module, opt: torch.optim.Optimizer, pool: torch.Tensor, n: int,
+                   g: torch.Generator) -> None:
+    """``n`` further Ψ-steps, each on a random batch of ``pool`` (``(N, dim)`` base descriptors of
+    training keypoints) drawn as the inverse-mlp attack draws its batches, through Θ′ as deployed."""
+    dev = next(unwrap(psi).parameters()).device
+    for _ in range(n):
+        x = pool[torch.randint(0, pool.shape[0], (min(INVERSE_BATCH, pool.shape[0]),), generator=g)].to(dev)
+        ninja.eval()
+        with torch.no_grad():
+            enc = ninja(x)
+        _fit_step(psi, opt, enc, x)
+
+
+def _fit_step(psi: nn.Module, opt: torch.optim.Optimizer, enc: torch.Tensor, base: torch.Tensor) -> float:
     psi.train()
-    r = inverse_error(psi(enc), batch["desc"][batch["valid"]])
+    r = inverse_error(psi(enc), base)
     opt.zero_grad(set_to_none=True)
     r.backward()
     opt.step()
@@ -407,6 +423,8 @@ def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
         joint["projection_floor"] = jc.projection_floor
     if not jc.theta_amp:
         joint["theta_amp"] = False
+    if jc.psi_steps != 1:
+        joint["psi_steps"] = jc.psi_steps
     return joint
 
 
@@ -433,6 +451,8 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         raise NinjaError(f"joint_stage.phi_steps must be at least 1, got {jc.phi_steps}")
     if jc.inverse_ratio < 0:
         raise NinjaError(f"joint_stage.inverse_ratio must be 0 (off) or positive, got {jc.inverse_ratio}")
+    if jc.psi_steps < 1:
+        raise NinjaError(f"joint_stage.psi_steps must be at least 1, got {jc.psi_steps}")
     mu = inverse_weight(cfg, lam)  # none without λ, so λ = 0 trains no Ψ
     terms = utility_terms(cfg)
     project = bool(jc.utility_projection)
@@ -448,6 +468,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR)
         models["psi"], optimizers["psi"] = psi, opt_psi
     psi_fwd = wrap_ddp(psi, d) if psi is not None else None
+    psi_pool = train.desc[train.valid] if psi is not None and jc.psi_steps > 1 else None
 
     def fit_psi() -> None:
         """Ψ's start: the attack's learned inverse of the current Θ, fitted on every training keypoint."""
@@ -481,6 +502,9 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             if psi is not None:
                 tot["inverse_theta"] += t["inverse_theta"]
                 tot["inverse_psi"] += psi_step(ninja, psi_fwd, opt_psi, batches[0])
+                if jc.psi_steps > 1:  # seeded by the step, so a resumed run draws the same batches
+                    psi_pool_steps(ninja, psi_fwd, opt_psi, psi_pool, jc.psi_steps - 1,
+                                   make_generator(seed, "psi_pool", d.rank, step))
             if jc.phi_reset_every and (step + 1) % jc.phi_reset_every == 0 and step + 1 < jc.epochs * jc.steps_per_epoch:
                 # a fresh Φ, trained on the current Θ before the next Θ-step relies on it
                 reset_adversary(phi, opt_phi, cfg, seed, step)
