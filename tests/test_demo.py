@@ -8,7 +8,7 @@ from ninjadesc.cli import cli
 
 
 def test_demo_tiny_tells_the_whole_story(tmp_path):
-    r = CliRunner().invoke(cli, ["demo", "--preset", "tiny", "--crops-per-photo", "3", "--out", str(tmp_path / "demo")])
+    r = CliRunner().invoke(cli, ["demo", "--train", "--preset", "tiny", "--crops-per-photo", "3", "--out", str(tmp_path / "demo")])
     assert r.exit_code == 0, r.output
     out = tmp_path / "demo"
     m = json.loads((out / "metrics.json").read_text())
@@ -64,14 +64,21 @@ def test_demo_refuses_a_folder_it_did_not_write(tmp_path):
     (user / "data").mkdir(parents=True)
     (user / "data" / "survey.csv").write_text("a,b\n1,2\n")
     (user / "notes.txt").write_text("keep me")
-    r = CliRunner().invoke(cli, ["demo", "--preset", "tiny", "--out", str(user)])
+    r = CliRunner().invoke(cli, ["demo", "--train", "--preset", "tiny", "--out", str(user)])
     assert r.exit_code == 2 and "did not write" in r.output and "Traceback" not in r.output
     assert (user / "data" / "survey.csv").read_text() == "a,b\n1,2\n" and (user / "notes.txt").read_text() == "keep me"
     assert sorted(p.name for p in user.rglob("*")) == ["data", "notes.txt", "survey.csv"]  # nothing added either
     f = tmp_path / "file"
     f.write_text("x")
-    r = CliRunner().invoke(cli, ["demo", "--preset", "tiny", "--out", str(f)])
+    r = CliRunner().invoke(cli, ["demo", "--train", "--preset", "tiny", "--out", str(f)])
     assert r.exit_code == 2 and "is a file" in r.output and f.read_text() == "x"
+
+
+def test_demo_options_that_only_training_uses_need_train(tmp_path):
+    r = CliRunner().invoke(cli, ["demo", "--preset", "tiny", "--out", str(tmp_path / "d")])
+    assert r.exit_code == 2 and "add --train" in r.output and not (tmp_path / "d").exists()
+    r = CliRunner().invoke(cli, ["demo", "--train", "--model", "sift", "--out", str(tmp_path / "d")])
+    assert r.exit_code == 2 and "give one of them" in r.output and not (tmp_path / "d").exists()
 
 
 def test_demo_rewrites_only_its_own_photo_folders(tmp_path):

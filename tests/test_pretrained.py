@@ -132,3 +132,32 @@ def test_audit_on_a_small_folder(models, photo_sets, tmp_path):
     assert "may recover more" in m["caveat"] and "may recover more" in r.output
     r = CliRunner().invoke(cli, ["audit", "--images", str(photo_sets["test"]), "--model", "tiny", "--out", str(out)])
     assert r.exit_code == 2 and "--overwrite" in r.output
+
+
+def test_demo_shows_the_packaged_model_without_training(models, tmp_path):
+    out = tmp_path / "demo"
+    r = CliRunner().invoke(cli, ["demo", "--model", "tiny", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "metrics.json").read_text())
+    test = ["astronaut.png", "camera.png", "chelsea.png", "coffee.png", "grace_hopper.png", "rocket.png"]
+    assert m["mode"] == "packaged" and m["model"] == "pretrained:tiny" and m["images"]["test"] == test
+    assert not (out / "run").exists() and not (out / "data" / "train").exists()  # nothing trained here
+    # its numbers are the audit's per-photo SSIMs of the packaged attackers
+    a = json.loads((out / "audit" / "metrics.json").read_text())
+    per = {k: np.array(a["per_image"]["ssim"][k]) for k in ("raw", "ninjadesc", "kponly")}
+    for k in per:
+        assert m[f"attack_{k}"]["ssim"] == pytest.approx(per[k].mean()) and m[f"attack_{k}"]["n_images"] == 6
+    assert m["gap_raw_minus_kponly"] == pytest.approx(per["raw"].mean() - per["kponly"].mean())
+    if per["raw"].mean() > per["kponly"].mean():
+        share = (per["raw"].mean() - per["ninjadesc"].mean()) / (per["raw"].mean() - per["kponly"].mean())
+        assert m["gap_closed"] == pytest.approx(share)
+    assert m["utility"]["n_pairs"] == 6 and 0 <= m["utility"]["mma@3_ninjadesc"] <= 1
+    assert (out / "reconstructions.png").read_bytes() == (out / "audit" / "reconstructions.png").read_bytes()
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 2 and "no packaged model saw" in html and "may recover more" in html
+    assert f"{m['attack_raw']['ssim']:.3f}" in r.output and "report.html" in r.output
+    # the folder is the demo's: a rerun reuses it
+    r = CliRunner().invoke(cli, ["demo", "--model", "tiny", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, ["demo", "--model", "nope", "--out", str(tmp_path / "d2")])
+    assert r.exit_code != 0 and "no packaged model 'nope'" in r.output and not (tmp_path / "d2").exists()

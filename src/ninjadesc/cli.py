@@ -318,20 +318,39 @@ def train(images_all, split, skip_bad_images, train_images, val_images, base, we
         click.echo(f"run {out}: {s12}{s3} ({m['wall_s']:.0f} s)")
 
 
-@cli.command(epilog=example('ninjadesc demo --out ninjadesc-demo'), short_help='The whole method on built-in photos, no download.')
+@cli.command(epilog=example('ninjadesc demo --out ninjadesc-demo', 'ninjadesc demo --train --out demo-trained'),
+             short_help='The leak and its fix on built-in photos, no download.')
 @click.option("--out", default="ninjadesc-demo", show_default=True, type=click.Path(file_okay=False),
               help="folder for the demo (new or empty, or an earlier demo's)")
-@click.option("--preset", type=click.Choice(PRESETS), default="demo", show_default=True,
-              help="named configuration (demo: the 128-px, minutes-long one)")
+@click.option("--model", default=None, help="packaged model to show (default sift; `ninjadesc info` lists them)")
+@click.option("--train", "train", is_flag=True,
+              help="train NinjaNet and three attackers here from scratch instead of using the packaged model "
+                   "(the `demo` preset: 485 s on 2 cores with bf16 instructions, about 3–4× longer without)")
+@click.option("--preset", type=click.Choice(PRESETS), default=None,
+              help="with --train: named configuration (default demo, the minutes-long one)")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="override one config value, e.g. --set joint_stage.lam=100 (repeatable)")
+              help="with --train: override one config value, e.g. --set joint_stage.lam=100 (repeatable)")
 @click.option("--crops-per-photo", type=click.IntRange(1), default=None,
-              help="random training views per training photo (default: the demo's own)")
-def demo(out, preset, overrides, crops_per_photo) -> None:
-    """The whole method on photographs that ship with the installed packages: no download, minutes."""
-    from ninjadesc.demo import CROPS_PER_PHOTO, run_demo, summary_table
+              help="with --train: random training views per training photo (default: the demo's own)")
+def demo(out, model, train, preset, overrides, crops_per_photo) -> None:
+    """Six photographs that ship with the installed packages, attacked through raw SIFT, NinjaDesc
+    and keypoints alone by the packaged attackers: the leak and what NinjaDesc hides, in seconds.
+    `--train` trains everything here instead (minutes)."""
+    from ninjadesc.demo import CROPS_PER_PHOTO, run_demo, run_packaged_demo, summary_table
+    from ninjadesc.pretrained import available
 
-    m = run_demo(Path(out), preset, list(overrides), crops_per_photo=crops_per_photo or CROPS_PER_PHOTO)
+    if train and model:
+        raise click.UsageError("--model names a packaged model; --train trains its own instead: give one of them")
+    if not train and (preset or overrides or crops_per_photo):
+        raise click.UsageError("--preset, --set and --crops-per-photo set up training: add --train")
+    if not train and model is None and "sift" not in available():
+        click.echo("this install carries no packaged model (pretrained:sift): training everything here instead, "
+                   "as `ninjadesc demo --train` does (minutes)", err=True)
+        train = True
+    if train:
+        m = run_demo(Path(out), preset or "demo", list(overrides), crops_per_photo=crops_per_photo or CROPS_PER_PHOTO)
+    else:
+        m = run_packaged_demo(Path(out), model or "sift")
     click.echo(f"demo finished in {m['wall_s']:.0f} s on {m['attack_raw']['n_images']} held-out photos\n")
     click.echo(summary_table(m) + "\n")
     for k, v in m["figures"].items():

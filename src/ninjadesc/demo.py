@@ -1,16 +1,26 @@
 """``ninjadesc demo``: the whole story on the embedded default data, with no download.
 
-1. The photographs that ship inside installed packages are written to ``OUT/data/{train,val,test}``
-   (training photos as many random crops) and the six held-out photos become image pairs with
-   known homographies in ``OUT/data/pairs``.
-2. NinjaNet is trained for SIFT, all three stages (``OUT/run``).
-3. Three fresh attackers with one budget invert the held-out photos' maps: raw SIFT (it leaks),
-   NinjaDesc (it should conceal) and keypoints only (what positions alone give: the floor).
-4. Matching utility: MMA of raw SIFT and of NinjaDesc on the pairs.
+By default (:func:`run_packaged_demo`, seconds) the packaged model does the work, trained by the
+project on its own photos:
 
-Outputs: ``reconstructions.png`` (original | raw | NinjaDesc | keypoints only, SSIM under each),
-``matches.png`` (one pair, both descriptors), ``metrics.json`` and ``report.html`` (one page that
-embeds both figures).
+1. Six photographs that ship inside installed packages are written to ``OUT/data/test`` and become
+   image pairs with known homographies in ``OUT/data/pairs``; no packaged model saw them.
+2. ``ninjadesc audit`` on them (``OUT/audit``): the packaged attackers invert raw SIFT (it leaks),
+   the packaged NinjaDesc (it should conceal) and keypoints only (what positions alone give: the
+   floor).
+3. Matching utility: MMA of raw SIFT and of the packaged NinjaDesc on the pairs.
+
+With ``--train`` (:func:`run_demo`, minutes) everything is trained here from scratch instead:
+
+1. The embedded photographs are written to ``OUT/data/{train,val,test}`` (training photos as many
+   random crops), the six held-out photos become the pairs.
+2. NinjaNet is trained for SIFT, all three stages (``OUT/run``).
+3. Three fresh attackers with one budget invert the held-out photos' maps (``OUT/attack_*``).
+4. Matching utility as above.
+
+Outputs, either way: ``reconstructions.png`` (original | raw | NinjaDesc | keypoints only, SSIM
+under each), ``matches.png`` (one pair, both descriptors), ``metrics.json`` and ``report.html``
+(one page that embeds both figures).
 """
 
 from __future__ import annotations
@@ -65,18 +75,78 @@ def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None
                                cache_dir=cache) for key, folder in ATTACKS}
     comparison_grid([out / folder for _, folder in ATTACKS], out / "reconstructions.png",
                     [f"raw {cfg.base}", f"NinjaDesc λ={cfg.joint_stage.lam:g}", "keypoints only"])
+    per = {k: attacks[k]["per_image"]["ssim"] for k in attacks}
+    metrics = {
+        "mode": "train", "preset": cfg.preset, "base": cfg.base, "lambda": cfg.joint_stage.lam,
+        "train": {k: train[k] for k in ("final_val_fpr95", "wall_s", "perceptual", "perceptual_source")},
+        **{f"attack_{k}": {m: a[m] for m in ("ssim", "psnr", "mae", "n_images", "steps")} for k, a in attacks.items()},
+        **_leak_and_utility(out, per, specs, pairs_dir, cfg),
+        "images": {k: list(v.names) for k, v in sets.items()}, "sources": SOURCES,
+        "figures": _figures(out), "wall_s": time.perf_counter() - t0, "environment": environment(),
+    }
+    write_json(out / "metrics.json", metrics)
+    _report(out, metrics, _trained_intro(metrics))
+    return metrics
+
+
+def run_packaged_demo(out: Path, name: str = "sift", cache_dir: str | Path | None = None) -> dict[str, Any]:
+    """The default demo: packaged model ``name`` and its attackers on the six held-out photos, at
+    the packaged model's own scale (its config); nothing is trained. Outputs as :func:`run_demo`'s,
+    plus ``OUT/audit`` (the audit of the six photos, with face detection)."""
+    from ninjadesc.config import Config
+    from ninjadesc.evaluation.audit import run_audit
+    from ninjadesc.pretrained import PREFIX, model_dir, verify
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    folder = model_dir(name)  # an unknown name is refused before anything is written
+    card = verify(folder)
+    cfg = Config.load(folder / "config.yaml")
+    seed = cfg.runtime.seed
+    seed_everything(seed)
+    claim_folder(out)
+    _fresh_data(out / "data", cfg, 0)  # no training views: a later --train run writes them afresh
+    folders = write_demo_images(out / "data", 0, seed, splits=("test",))
+    pairs_dir = write_demo_pairs(folders["test"], out / "data" / "pairs", cfg, seed)
+    test = image_set(folders["test"])
+    a = run_audit(test, out / "audit", name, cache_dir if cache_dir is not None else out / "cache")
+    shutil.copyfile(out / "audit" / "reconstructions.png", out / "reconstructions.png")
+    base = card["base"]
+    specs = {"raw": resolve(f"raw:{base}", cfg.base_weights), "ninjadesc": resolve(f"{PREFIX}{name}"),
+             "kponly": resolve(f"kponly:{base}", cfg.base_weights)}
+    steps = ((card.get("figures") or {}).get("attack_budget") or {}).get("steps")
+    metrics = {
+        "mode": "packaged", "model": f"{PREFIX}{name}", "preset": cfg.preset, "base": base, "lambda": card["lambda"],
+        **{f"attack_{k}": {"ssim": r["ssim"], "ssim_ci": r["ssim_ci"], "n_images": a["n_images"], "steps": steps,
+                           "face_detect_rate": r["face_detect_rate"]} for k, r in a["rows"].items()},
+        **_leak_and_utility(out, a["per_image"]["ssim"], specs, pairs_dir, cfg),
+        "attackers": a["attackers"], "caveat": a["caveat"],
+        "images": {"test": list(test.names)}, "sources": SOURCES,
+        "figures": {**_figures(out), "audit": str(out / "audit" / "report.html")},
+        "wall_s": time.perf_counter() - t0, "environment": environment(),
+    }
+    write_json(out / "metrics.json", metrics)
+    _report(out, metrics, _packaged_intro(metrics))
+    return metrics
+
+
+def _figures(out: Path) -> dict[str, str]:
+    return {"reconstructions": str(out / "reconstructions.png"), "matches": str(out / "matches.png"),
+            "report": str(out / "report.html")}
+
+
+def _leak_and_utility(out: Path, per: dict[str, list[float]], specs: dict[str, Descriptor], pairs_dir: Path,
+                      cfg) -> dict[str, Any]:
+    """The demo's numbers from the attackers' per-photo SSIMs (``per``: raw, ninjadesc, kponly; one
+    attacker seed each) and MMA on the pairs in ``pairs_dir``; draws ``OUT/matches.png``."""
     seqs = read_sequences(pairs_dir)
     mma = {key: evaluate_mma(specs[key], seqs, cfg) for key in ("raw", "ninjadesc")}
     _matches(out / "matches.png", seqs[0], {f"raw {cfg.base}": specs["raw"], "NinjaDesc": specs["ninjadesc"]}, cfg)
-    raw, kp = attacks["raw"]["ssim"], attacks["kponly"]["ssim"]
-    per = {k: attacks[k]["per_image"]["ssim"] for k in attacks}
-    # paired bootstrap over the held-out photos (one attacker seed each); the floor is keypoints only
+    raw, kp = (sum(per[k]) / len(per[k]) for k in ("raw", "kponly"))
+    # paired bootstrap over the held-out photos; the floor is keypoints only
     privacy = paired_privacy(per["raw"], per["ninjadesc"], [per["kponly"]], cfg.runtime.seed)
     leak = [r - f for r, f in zip(per["raw"], per["kponly"])]
-    metrics = {
-        "preset": cfg.preset, "base": cfg.base, "lambda": cfg.joint_stage.lam,
-        "train": {k: train[k] for k in ("final_val_fpr95", "wall_s", "perceptual", "perceptual_source")},
-        **{f"attack_{k}": {m: a[m] for m in ("ssim", "psnr", "mae", "n_images", "steps")} for k, a in attacks.items()},
+    return {
         "gap_raw_minus_kponly": raw - kp,
         "gap_closed": privacy["gap_closed"]["mean"],
         "ci": {"gap_raw_minus_kponly": mean_ci(leak, cfg.runtime.seed), "gap_closed": privacy["gap_closed"]["ci"]},
@@ -84,14 +154,7 @@ def run_demo(out: Path, preset: str = "demo", overrides: list[str] | None = None
                     "n_pairs": mma["raw"]["n_pairs"], "mean_matches_raw": mma["raw"]["mean_matches"],
                     "mean_matches_ninjadesc": mma["ninjadesc"]["mean_matches"],
                     "mma_raw": mma["raw"]["mma"], "mma_ninjadesc": mma["ninjadesc"]["mma"]},
-        "images": {k: list(v.names) for k, v in sets.items()}, "sources": SOURCES,
-        "figures": {"reconstructions": str(out / "reconstructions.png"), "matches": str(out / "matches.png"),
-                    "report": str(out / "report.html")},
-        "wall_s": time.perf_counter() - t0, "environment": environment(),
     }
-    write_json(out / "metrics.json", metrics)
-    _report(out, metrics)
-    return metrics
 
 
 def _matches(path: Path, seq, descriptors: dict[str, Descriptor], cfg) -> None:
@@ -166,16 +229,30 @@ def summary_table(m: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _report(out: Path, m: dict[str, Any]) -> None:
-    n = m["attack_raw"]["n_images"]
+def _trained_intro(m: dict[str, Any]) -> str:
+    return (f"Three attackers with the same budget ({m['attack_raw']['steps']} steps each) were trained from scratch "
+            f"to turn sparse descriptor maps back into photographs, then shown {m['attack_raw']['n_images']} photos "
+            f"they never saw. Raw {m['base']} descriptors leak the image; NinjaDesc should leave little more than "
+            f"the keypoint positions do. Matching is measured on {m['utility']['n_pairs']} image pairs made from "
+            f"the same photos.")
+
+
+def _packaged_intro(m: dict[str, Any]) -> str:
+    a = m["attackers"]
+    budget = a.get("budget") or {}
+    steps = f"{budget['steps']} steps each, " if budget.get("steps") else ""
+    return (f"The attackers packaged with {m['model']} ({steps}trained by the project on its "
+            f"{a['training_photos']} training photos) turn sparse descriptor maps back into photographs; here they "
+            f"are shown {m['attack_raw']['n_images']} photos no packaged model saw. Raw {m['base']} descriptors "
+            f"leak the image; NinjaDesc should leave little more than the keypoint positions do. Matching is "
+            f"measured on {m['utility']['n_pairs']} image pairs made from the same photos. {m['caveat']}")
+
+
+def _report(out: Path, m: dict[str, Any], intro: str) -> None:
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>NinjaDesc demo</title><style>"
             f"body{{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}}img{{max-width:100%}}"
             f"pre{{background:#f5f5f5;padding:1em}}</style></head><body><h1>NinjaDesc demo</h1>"
-            f"<p>Three attackers with the same budget ({m['attack_raw']['steps']} steps each) were trained from "
-            f"scratch to turn sparse descriptor maps back into photographs, then shown {n} photos they never "
-            f"saw. Raw {html.escape(m['base'])} descriptors leak the image; NinjaDesc should leave little more than "
-            f"the keypoint positions do. Matching is measured on {m['utility']['n_pairs']} image pairs made "
-            f"from the same photos.</p><pre>{html.escape(summary_table(m))}</pre>"
+            f"<p>{html.escape(intro)}</p><pre>{html.escape(summary_table(m))}</pre>"
             f"<h2>Reconstructions</h2>{embed_png(out / 'reconstructions.png')}<h2>Matches</h2>{embed_png(out / 'matches.png')}"
             f"<p>Photographs: {html.escape(m['sources'])}. Wall time {m['wall_s']:.0f} s.</p></body></html>")
     (out / "report.html").write_text(page)

@@ -63,11 +63,13 @@ def _uint8(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a if a.dtype == np.uint8 else a.astype(np.uint8))
 
 
-def write_demo_images(folder: str | Path, crops_per_photo: int, seed: int = 0) -> dict[str, Path]:
-    """Write the embedded photographs as PNG files; returns the split folders."""
+def write_demo_images(folder: str | Path, crops_per_photo: int, seed: int = 0,
+                      splits: tuple[str, ...] = tuple(SPLITS)) -> dict[str, Path]:
+    """Write the embedded photographs of ``splits`` (default all) as PNG files; returns their folders."""
     folder = Path(folder)
     out = {}
-    for split, names in SPLITS.items():
+    for split in splits:
+        names = SPLITS[split]
         d = folder / split
         d.mkdir(parents=True, exist_ok=True)
         for n in names:
