@@ -419,7 +419,6 @@ def test_joint_stage_with_inverse_adversary_logs_checkpoints_and_resumes(data, t
     """``joint_stage.inverse_ratio``: Ψ is fitted once at the stage's start, trained every step,
     checkpointed with Θ and Φ, logged (train and validation error), and an interrupted stage
     resumes to the same weights; a negative weight is refused."""
-    import ninjadesc.engine as engine
     import ninjadesc.training.stages as stages
     from ninjadesc.utils import NinjaError
 
@@ -445,18 +444,7 @@ def test_joint_stage_with_inverse_adversary_logs_checkpoints_and_resumes(data, t
 
     assert any(k.startswith("model.psi.") for k in load_file(str(tmp_path / "full" / "last.safetensors")))
 
-    real_barrier, calls = engine.barrier, {"n": 0}
-
-    def crash_after_first_epoch(d):
-        calls["n"] += 1
-        if calls["n"] == 1:
-            raise KeyboardInterrupt
-        real_barrier(d)
-
-    monkeypatch.setattr(engine, "barrier", crash_after_first_epoch)
-    with pytest.raises(KeyboardInterrupt):
-        run(tmp_path / "resumed")
-    monkeypatch.setattr(engine, "barrier", real_barrier)
+    _crash_after_first_epoch(monkeypatch, lambda: run(tmp_path / "resumed"))
     fits.clear()
     resumed, w_resumed = run(tmp_path / "resumed", resume=True)
     assert fits == []  # Ψ came back from the checkpoint
@@ -507,7 +495,6 @@ def test_psi_steps_let_psi_keep_up_and_resume_exactly(data, tmp_path, monkeypatc
     """``joint_stage.psi_steps`` = k: k − 1 further Ψ-steps per Θ-step on random batches of training
     keypoints; they fit Ψ to the current Θ, are drawn per step (a resumed run repeats them) and
     enter the resume settings only when k ≠ 1 (checkpoints from before the option still resume)."""
-    from ninjadesc import engine
     from ninjadesc.models.inverse import InverseMLP, inverse_error
     from ninjadesc.training.stages import joint_resume_metadata, psi_pool_steps
     from ninjadesc.utils import make_generator
@@ -541,18 +528,7 @@ def test_psi_steps_let_psi_keep_up_and_resume_exactly(data, tmp_path, monkeypatc
     one, w_one = run(cfg.with_overrides({"joint_stage.psi_steps": 1}), tmp_path / "one")
     full, w_full = run(cfg, tmp_path / "full")
     assert not _same(w_one, w_full)  # a stronger Ψ changes what Θ climbs
-    real_barrier, calls = engine.barrier, {"n": 0}
-
-    def crash_after_first_epoch(d):
-        calls["n"] += 1
-        if calls["n"] == 1:
-            raise KeyboardInterrupt
-        real_barrier(d)
-
-    monkeypatch.setattr(engine, "barrier", crash_after_first_epoch)
-    with pytest.raises(KeyboardInterrupt):
-        run(cfg, tmp_path / "resumed")
-    monkeypatch.setattr(engine, "barrier", real_barrier)
+    _crash_after_first_epoch(monkeypatch, lambda: run(cfg, tmp_path / "resumed"))
     resumed, w_resumed = run(cfg, tmp_path / "resumed", resume=True)
     assert _same(w_full, w_resumed)
     assert [r["val_inverse"] for r in resumed["history"]] == [r["val_inverse"] for r in full["history"]]
@@ -789,3 +765,21 @@ def test_theta_amp_off_runs_the_theta_step_in_fp32_and_is_recorded(data, tmp_pat
     assert r_bf16 != r_fp32
     assert joint_resume_metadata(data.cfg.with_overrides({"joint_stage.theta_amp": False}))["theta_amp"] is False
     assert "theta_amp" not in joint_resume_metadata(data.cfg)
+
+
+def _crash_after_first_epoch(monkeypatch, fn) -> None:
+    """Run ``fn`` with the first epoch's end raising KeyboardInterrupt: a run killed mid-stage."""
+    from ninjadesc import engine
+
+    real_barrier, calls = engine.barrier, {"n": 0}
+
+    def barrier(d):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise KeyboardInterrupt
+        real_barrier(d)
+
+    monkeypatch.setattr(engine, "barrier", barrier)
+    with pytest.raises(KeyboardInterrupt):
+        fn()
+    monkeypatch.setattr(engine, "barrier", real_barrier)

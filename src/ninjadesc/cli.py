@@ -10,6 +10,7 @@ import functools
 import inspect
 import json
 import logging
+import shlex
 import sys
 from pathlib import Path
 
@@ -581,7 +582,7 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
                                    "--set subspace.database=DIR (or --val-images DIR, the default)")
         cfg = cfg.with_overrides({"subspace.database": str(val_images)})
     d = _dist_device(cfg)
-    b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, " ".join(["ninjadesc", *sys.argv[1:]]),
+    b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, shlex.join(["ninjadesc", *sys.argv[1:]]),
               skip_bad_images, _seed_list("--seeds", seeds), sfm_dir, (None if attacks is None else [a.strip() for a in attacks.split(",") if a.strip()]),
               _image_set(faces_dir) if faces_dir else None, jobs, _seed_list("--train-seeds", train_seeds),
               baseline_list)
@@ -754,7 +755,7 @@ def package(bench, base, name, out, fp16, fp16_tolerance, test_images, licence, 
     """Write a packaged model (card, run files, attackers; every file checksummed) from a finished bench."""
     from ninjadesc.pretrained import build, card_text, fp16_change
 
-    cmd = " ".join(["ninjadesc", *sys.argv[1:]])
+    cmd = shlex.join(["ninjadesc", *sys.argv[1:]])  # quoted: the card's command must rerun as written
     change = None
     if fp16:
         if not test_images:
