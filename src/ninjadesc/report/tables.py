@@ -70,10 +70,12 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
     a = results["config"]["attack"]
     im = results["images"]
     seeds, train_seeds = results.get("attack_seeds") or [results["seed"]], results.get("train_seeds") or [results["seed"]]
-    note = (f"Fresh {a['arch']} attackers trained from scratch for {a['steps']:,} steps on the {im['train']} "
+    arch = {"unet": "UNet", "uresnet": "UResNet"}.get(a["arch"], a["arch"])
+    n_seeds = "one attacker seed" if len(seeds) == 1 else f"{len(seeds)} attacker seeds"
+    note = (f"Fresh {arch} attackers trained from scratch for {a['steps']:,} steps on the {im['train']} "
             f"training photos, selected on the {im['val']} validation photos, scored on the {im['test']} test "
             f"photos at {results['config']['images']['size']} px (`{results['preset']}` preset). Raw, the floor and "
-            f"the default have {len(seeds)} attacker seed{'s' if len(seeds) > 1 else ''}"
+            f"the default have {n_seeds}"
             + (f", the default {len(train_seeds)} training seeds" if len(train_seeds) > 1 else ", one training seed")
             + ". Intervals: 95 % paired bootstrap over the test photos"
             + (" and training seeds" if len(train_seeds) > 1 else "")
