@@ -185,21 +185,8 @@ def test_resume_after_interruption_equals_uninterrupted_run(data, photo_sets, tm
     tr, va = image_set(photo_sets["train"]), image_set(photo_sets["val"])
     cfg = data.cfg
     full = train_mod.main(cfg, tr, va, tmp_path / "full", DistInfo())
-    import ninjadesc.engine as engine
-
-    real_barrier = engine.barrier
-    calls = {"n": 0}
-
-    def crash_after_third_epoch(d):
-        calls["n"] += 1
-        if calls["n"] == 3:  # stage 1 has 2 epochs: this is stage 2's first epoch, checkpointed
-            raise KeyboardInterrupt
-        real_barrier(d)
-
-    monkeypatch.setattr(engine, "barrier", crash_after_third_epoch)
-    with pytest.raises(KeyboardInterrupt):
-        train_mod.main(cfg, tr, va, tmp_path / "resumed", DistInfo())
-    monkeypatch.setattr(engine, "barrier", real_barrier)
+    # stage 1 has 2 epochs: the third epoch's end is stage 2's first, checkpointed
+    _crash_at_epoch_end(monkeypatch, lambda: train_mod.main(cfg, tr, va, tmp_path / "resumed", DistInfo()), 3)
     assert not (tmp_path / "resumed" / "ninjanet.safetensors").exists()
     res = train_mod.main(cfg, tr, va, tmp_path / "resumed", DistInfo(), resume=True)
     wa, wb = _weights(tmp_path / "full"), _weights(tmp_path / "resumed")
@@ -444,7 +431,7 @@ def test_joint_stage_with_inverse_adversary_logs_checkpoints_and_resumes(data, t
 
     assert any(k.startswith("model.psi.") for k in load_file(str(tmp_path / "full" / "last.safetensors")))
 
-    _crash_after_first_epoch(monkeypatch, lambda: run(tmp_path / "resumed"))
+    _crash_at_epoch_end(monkeypatch, lambda: run(tmp_path / "resumed"))
     fits.clear()
     resumed, w_resumed = run(tmp_path / "resumed", resume=True)
     assert fits == []  # Ψ came back from the checkpoint
@@ -528,7 +515,7 @@ def test_psi_steps_let_psi_keep_up_and_resume_exactly(data, tmp_path, monkeypatc
     one, w_one = run(cfg.with_overrides({"joint_stage.psi_steps": 1}), tmp_path / "one")
     full, w_full = run(cfg, tmp_path / "full")
     assert not _same(w_one, w_full)  # a stronger Ψ changes what Θ climbs
-    _crash_after_first_epoch(monkeypatch, lambda: run(cfg, tmp_path / "resumed"))
+    _crash_at_epoch_end(monkeypatch, lambda: run(cfg, tmp_path / "resumed"))
     resumed, w_resumed = run(cfg, tmp_path / "resumed", resume=True)
     assert _same(w_full, w_resumed)
     assert [r["val_inverse"] for r in resumed["history"]] == [r["val_inverse"] for r in full["history"]]
@@ -767,15 +754,16 @@ def test_theta_amp_off_runs_the_theta_step_in_fp32_and_is_recorded(data, tmp_pat
     assert "theta_amp" not in joint_resume_metadata(data.cfg)
 
 
-def _crash_after_first_epoch(monkeypatch, fn) -> None:
-    """Run ``fn`` with the first epoch's end raising KeyboardInterrupt: a run killed mid-stage."""
+def _crash_at_epoch_end(monkeypatch, fn, n: int = 1) -> None:
+    """Run ``fn`` with the ``n``-th epoch end (counted over every stage) raising KeyboardInterrupt:
+    a run killed mid-training, after that epoch's checkpoint."""
     from ninjadesc import engine
 
     real_barrier, calls = engine.barrier, {"n": 0}
 
     def barrier(d):
         calls["n"] += 1
-        if calls["n"] == 1:
+        if calls["n"] == n:
             raise KeyboardInterrupt
         real_barrier(d)
 

@@ -44,14 +44,26 @@ def fit_inverse(mlp: InverseMLP, ninja: torch.Tensor, base: torch.Tensor, steps:
     opt = opt or torch.optim.Adam(mlp.parameters(), lr=INVERSE_LR)
     g = make_generator(seed, "inverse-mlp")
     dev = next(mlp.parameters()).device
-    mlp.train()
     for _ in progress(range(steps), desc="inverse MLP", unit="step"):
-        idx = torch.randint(0, ninja.shape[0], (min(batch, ninja.shape[0]),), generator=g)
-        loss = inverse_error(mlp(ninja[idx].to(dev)), base[idx].to(dev))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        idx = draw_batch(ninja.shape[0], g, batch)
+        inverse_step(mlp, opt, ninja[idx].to(dev), base[idx].to(dev))
     return mlp.eval()
+
+
+def draw_batch(n_rows: int, g: torch.Generator, batch: int = INVERSE_BATCH) -> torch.Tensor:
+    """Row indices of one inverse-MLP batch: ``min(batch, n_rows)`` draws with replacement."""
+    return torch.randint(0, n_rows, (min(batch, n_rows),), generator=g)
+
+
+def inverse_step(mlp: nn.Module, opt: torch.optim.Optimizer, enc: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+    """One optimiser step of ``mlp`` (train mode) on ``enc`` → ``base`` ((B, D) each, on its device);
+    returns the step's loss, detached."""
+    mlp.train()
+    loss = inverse_error(mlp(enc), base)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return loss.detach()
 
 
 def train_inverse_mlp(ninja: torch.Tensor, base: torch.Tensor, steps: int, seed: int) -> InverseMLP:

@@ -44,7 +44,7 @@ from ninjadesc.features.samples import SampleSet
 from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
 from ninjadesc.losses import ReconstructionLoss, UtilityTerms, utility_loss
-from ninjadesc.models.inverse import INVERSE_BATCH, INVERSE_LR, InverseMLP, fit_inverse, inverse_error
+from ninjadesc.models.inverse import INVERSE_LR, InverseMLP, draw_batch, fit_inverse, inverse_error, inverse_step
 from ninjadesc.models.inversion import apply_inversion, build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, pair_sources
@@ -350,7 +350,7 @@ def probe_inverse(ninja: NinjaNet, train, enc_val: torch.Tensor, base_val: torch
 
 def psi_step(ninja: NinjaNet, psi: nn.Module, opt: torch.optim.Optimizer, batch: dict[str, torch.Tensor]) -> float:
     """(iii) One Ψ-step: minimise ``L_inv(batch; Θ′, Ψ)`` with Θ′ (eval mode) detached."""
-    return _fit_step(psi, opt, encode_valid(ninja, batch), batch["desc"][batch["valid"]])
+    return float(inverse_step(psi, opt, encode_valid(ninja, batch), batch["desc"][batch["valid"]]))
 
 
 def psi_pool_steps(ninja: NinjaNet, psi: nn.Module, opt: torch.optim.Optimizer, pool: torch.Tensor, n: int,
@@ -358,21 +358,12 @@ def psi_pool_steps(ninja: NinjaNet, psi: nn.Module, opt: torch.optim.Optimizer, 
     """``n`` further Ψ-steps, each on a random batch of ``pool`` (``(N, dim)`` base descriptors of
     training keypoints) drawn as the inverse-mlp attack draws its batches, through Θ′ as deployed."""
     dev = next(unwrap(psi).parameters()).device
+    ninja.eval()
     for _ in range(n):
-        x = pool[torch.randint(0, pool.shape[0], (min(INVERSE_BATCH, pool.shape[0]),), generator=g)].to(dev)
-        ninja.eval()
+        x = pool[draw_batch(pool.shape[0], g)].to(dev)
         with torch.no_grad():
             enc = ninja(x)
-        _fit_step(psi, opt, enc, x)
-
-
-def _fit_step(psi: nn.Module, opt: torch.optim.Optimizer, enc: torch.Tensor, base: torch.Tensor) -> float:
-    psi.train()
-    r = inverse_error(psi(enc), base)
-    opt.zero_grad(set_to_none=True)
-    r.backward()
-    opt.step()
-    return float(r.detach())
+        inverse_step(psi, opt, enc, x)
 
 
 def _groups(it, k: int):
