@@ -8,6 +8,7 @@ from click.testing import CliRunner
 
 from ninjadesc.cli import cli
 from ninjadesc.config import Config, load_config
+from ninjadesc.evaluation.stats import worst_case_privacy
 
 
 def test_bench_tiny_end_to_end_and_resume_does_nothing(photo_sets, sequences, tmp_path, caplog):
@@ -138,7 +139,15 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
             assert rows[k]["attacks"][n]["gap_closed"] == pytest.approx(want), (k, n)
         assert wc["gap_closed"] == pytest.approx(min(a["gap_closed"] for a in rows[k]["attacks"].values())), k
         if k == "lam_1":
-            assert wc["ci"][0] <= wc["gap_closed"] <= wc["ci"][1]
+            # its interval is the protocol's, from the cells' per-image SSIMs; tiny attackers can leave raw
+            # barely above the floor, where resamples leave the gap undefined and the interval is None
+            kp0 = json.loads((out / "sift" / "kponly" / "attack" / "metrics.json").read_text())["per_image"]["ssim"]
+            mean0 = json.loads((out / "mean-image" / "attack" / "metrics.json").read_text())["per_image"]["ssim"]
+            want = worst_case_privacy(raw0, {n: m["per_image"]["ssim"] for n, m in measured.items()},
+                                      [kp0, mean0], 0)["worst_case"]["ci"]
+            assert wc["ci"] == (None if want is None else pytest.approx([100 * v for v in want]))
+            if wc["ci"] is not None:
+                assert wc["ci"][0] <= wc["gap_closed"] <= wc["ci"][1]
         assert rows[k]["ssim"] == measured["direct"]["ssim"]  # the row's own figure stays the direct attack's
     matrix_s = sum(a["wall_s"] for k in ("raw", "lam_1") for n, a in rows[k]["attacks"].items() if n != "direct")
     assert res["bases"]["sift"]["compute_s"] > matrix_s > 0  # the matrix's compute is counted
@@ -149,7 +158,8 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
     report = (out / "report.md").read_text()
     assert report.index("## Headline") < report.index("## Privacy")
     wc1 = rows["lam_1"]["worst_case"]
-    assert f"{wc1['gap_closed']:.0f} % [{wc1['ci'][0]:.0f}, {wc1['ci'][1]:.0f}] ({wc1['attack']})" in report
+    wc1_ci = f"[{wc1['ci'][0]:.0f}, {wc1['ci'][1]:.0f}]" if wc1["ci"] else None  # None: see the interval above
+    assert f"{wc1['gap_closed']:.0f} % {wc1_ci or '–'} ({wc1['attack']})" in report
     # a Markdown table written from results.json, and --check telling when it is out of date
     docs = tmp_path / "docs"
     docs.mkdir()
@@ -165,7 +175,7 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
     assert "typed by hand" not in page
     lam1 = rows["lam_1"]
     assert f"| **{lam1['ssim']:.3f}** [{lam1['ssim_ci'][0]:.3f}, {lam1['ssim_ci'][1]:.3f}]" in page
-    assert f"| **{wc1['gap_closed']:.0f} %** [{wc1['ci'][0]:.0f}, {wc1['ci'][1]:.0f}] ({wc1['attack']})" in page
+    assert f"| **{wc1['gap_closed']:.0f} %**{' ' + wc1_ci if wc1_ci else ''} ({wc1['attack']})" in page
     assert f"**{100 + lam1['mma@3_change_pct']:.1f} %**" in page
     assert CliRunner().invoke(cli, ["tables", "--check", str(md)]).exit_code == 0
     assert set(res["faces"]) == {"original", "raw:sift", "sift lam_1", "kponly:sift", "mean-image"}
@@ -570,3 +580,48 @@ def test_bench_subspace_baseline_rows(photo_sets, sequences, tmp_path):
                                  str(tmp_path / "d")])
     assert r.exit_code == 2 and "are test photos" in r.output
     assert not (tmp_path / "d" / "sift").exists()  # refused before the first cell
+
+
+def test_bench_a_trained_model_without_training(photo_sets, sequences, tmp_path):
+    """--model pretrained:sift: the packaged NinjaNet is its λ's row beside raw and the floor; nothing is
+    trained, a rerun reuses every cell, and the row's cells are redone for another NinjaNet."""
+    from ninjadesc.pretrained import run_dir, sha256
+    from ninjadesc.report.tables import results_table
+
+    out = tmp_path / "b"
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--model", "pretrained:sift",
+            "--attacks", "direct,inverse-mlp", "--preset", "tiny", "--out", str(out)]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "results.json").read_text())
+    assert res["model"] == "pretrained:sift" and res["lams"] == [10.0] and res["headline_lambda"] == 10.0
+    assert not (out / "sift" / "stages12").exists()  # nothing trained
+    row_dir = out / "sift" / "lam_10"
+    assert not (row_dir / "ninjanet.safetensors").exists()
+    claimed = json.loads((row_dir / "model.json").read_text())
+    assert claimed["ninjanet_sha256"] == sha256(run_dir("pretrained:sift") / "ninjanet.safetensors")
+    for cell in ("attack", "attack_inverse-mlp", "utility"):
+        assert json.loads((row_dir / cell / "metrics.json").read_text())["descriptor"] == "pretrained:sift"
+    row = res["bases"]["sift"]["rows"]["lam_10"]
+    assert row["train_wall_s"] is None and set(row["attacks"]) == {"direct", "inverse-mlp"}
+    assert row["worst_case"]["ssim"] == max(a["ssim"] for a in row["attacks"].values())
+    assert "packaged `pretrained:sift`, (λ = 10)" in results_table(res)
+    assert "pretrained:sift" in (out / "report.md").read_text()
+
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0 and "nothing recomputed" in r.output
+    r = CliRunner().invoke(cli, ["package", "--bench", str(out), "--out", str(tmp_path / "pkg")])
+    assert r.exit_code != 0 and "which it did not train" in r.output, r.output
+    # the row's folder measured another NinjaNet: its cells are retired, then redone for this one
+    (row_dir / "model.json").write_text(json.dumps({**claimed, "ninjanet_sha256": "0" * 64}))
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    assert "nothing recomputed" not in r.output and (out / "sift" / "lam_10.stale" / "attack" / "metrics.json").is_file()
+    assert json.loads((row_dir / "model.json").read_text()) == claimed
+
+    for extra, message in ((["--lams", "1"], "drop --lams"), (["--attacks", "direct,adaptive"], "does not ship"),
+                           (["--model", "pretrained:nope"], "no packaged model 'nope'")):
+        r = CliRunner().invoke(cli, [*args[:-2], *extra, "--out", str(tmp_path / "c")])
+        assert r.exit_code != 0 and message in r.output, r.output
+    assert not (tmp_path / "c" / "sift").exists()

@@ -24,3 +24,23 @@ def test_the_readme_and_results_tables_are_those_of_the_checked_in_results():
     root = Path(__file__).resolve().parents[1]
     for md in (root / "README.md", root / "docs" / "results.md"):
         assert update(md, check=True) == [], f"{md.name} is out of date: run `ninjadesc tables {md.name}`"
+
+
+def test_the_baseline_sentence_names_who_is_ahead_only_on_both_axes():
+    """The sentence under a table with subspace rows: one method is ahead only where it is at least as
+    good in worst-case gap closed and in MMA@3 (% of raw); otherwise the two trade, and it says so."""
+    from ninjadesc.report.tables import _against_baseline
+
+    def row(gap, ci, mma_change, m=None):
+        return {"worst_case": {"gap_closed": gap, "ci": ci}, "mma@3_change_pct": mma_change,
+                **({"subspace_dim": m} if m else {})}
+
+    ninja = row(35.0, [33.0, 37.0], -2.4)
+    ahead = _against_baseline(ninja, row(20.0, [18.0, 22.0], -40.0, 2))
+    assert ahead.startswith("NinjaDesc is ahead of the m = 2 subspaces on both axes: 35 % against 20 %")
+    assert "97.6 % against 60.0 %" in ahead and "overlap" not in ahead
+    behind = _against_baseline(ninja, row(36.0, [34.0, 38.0], -1.0, 4))
+    assert behind.startswith("The m = 4 subspaces are ahead of NinjaDesc") and "intervals overlap" in behind
+    trade = _against_baseline(ninja, row(60.0, [55.0, 65.0], -40.0, 4))
+    assert "neither is ahead" in trade and "the m = 4 subspaces hide more" in trade
+    assert "lack a worst case" in _against_baseline(ninja, row(None, None, -40.0, 2))

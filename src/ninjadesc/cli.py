@@ -529,11 +529,15 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
 @image_split_options("train", "val", "test")
 @click.option("--sequences", required=True, multiple=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences for the utility rows (repeatable)")
-@click.option("--bases", default="sift", show_default=True,
-              help="comma-separated base descriptors (hardtfeat needs --weights hardtfeat=FILE)")
+@click.option("--bases", default=None,
+              help="comma-separated base descriptors (hardtfeat needs --weights hardtfeat=FILE)  [default: sift; "
+                   "with --model, the model's base]")
 @click.option("--weights", "weights", multiple=True, metavar="NAME=FILE", help="weight file of a base (repeatable)")
 @click.option("--lams", default=None, help="comma-separated λ values [default: 0, the preset's λ "
               "(joint_stage.lam) and 10× it; cpu: 0,10,100]")
+@click.option("--model", default=None, metavar="RUN|pretrained:NAME",
+              help="bench this trained NinjaDesc instead of training: its row (its own λ) beside raw, the floor "
+                   "and any --baselines, with no --lams or --train-seeds; e.g. pretrained:sift")
 @click.option("--seeds", default=None, help="attacker seeds for the headline cells (raw, keypoints only, the default "
               "λ), e.g. 0,1,2; the config's seed (runtime.seed) is always included; extra seeds add cells to the "
               "same folder")
@@ -561,16 +565,29 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
               help="bench folder: one folder per cell, results.json, report.md / .html (rerun to resume)")
 @config_options(set_example="attack.steps=4000")
 def bench(images_all, split, skip_bad_images, train_images, val_images, test_images, sequences, bases, weights, lams,
-          seeds, train_seeds, sfm_dir, attacks, faces_dir, baselines, jobs, out, cache, cfg: Config) -> None:
-    """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable."""
+          model, seeds, train_seeds, sfm_dir, attacks, faces_dir, baselines, jobs, out, cache, cfg: Config) -> None:
+    """The λ sweep: raw, keypoint-only, mean image and NinjaDesc at each λ, per base; resumable.
+    With --model, one trained NinjaDesc benched as its λ's row, nothing trained."""
     from ninjadesc.bench import Bench, default_lams
 
-    try:
-        lam_list = [float(x) for x in lams.split(",") if x.strip()] if lams else default_lams(cfg)
-    except ValueError:
-        raise click.UsageError(f"--lams takes comma-separated numbers, e.g. --lams 0,10,100; got {lams!r}") from None
-    if not lam_list:
-        raise click.UsageError("--lams needs at least one λ value, e.g. --lams 0,10,100")
+    if model is not None:
+        from ninjadesc.evaluation.spec import read_run
+
+        if lams or train_seeds:
+            raise click.UsageError("--model benches a model already trained: drop --lams and --train-seeds (its "
+                                   "row is its own λ, its training seed its own)")
+        mcfg = read_run(model)[0]  # a missing run folder or an unknown pretrained name is refused here
+        bases = bases or mcfg.base
+        lam_list = [mcfg.joint_stage.lam]
+        cfg = cfg.with_overrides({"joint_stage.lam": mcfg.joint_stage.lam})  # the model's row is the headline
+    else:
+        try:
+            lam_list = [float(x) for x in lams.split(",") if x.strip()] if lams else default_lams(cfg)
+        except ValueError:
+            raise click.UsageError(f"--lams takes comma-separated numbers, e.g. --lams 0,10,100; got {lams!r}") from None
+        if not lam_list:
+            raise click.UsageError("--lams needs at least one λ value, e.g. --lams 0,10,100")
+    bases = bases or "sift"
     sets = resolve_images(cfg, ("train", "val", "test"), images_all, split,
                           {"train": train_images, "val": val_images, "test": test_images})
     w = _name_files("--weights", weights)
@@ -585,7 +602,7 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
     b = Bench(cfg, sets, list(sequences), base_list, w, lam_list, Path(out), d, cache, shlex.join(["ninjadesc", *sys.argv[1:]]),
               skip_bad_images, _seed_list("--seeds", seeds), sfm_dir, (None if attacks is None else [a.strip() for a in attacks.split(",") if a.strip()]),
               _image_set(faces_dir) if faces_dir else None, jobs, _seed_list("--train-seeds", train_seeds),
-              baseline_list)
+              baseline_list, model)
     b.run()
     if d.is_main:
         click.echo((Path(out) / "report.md").read_text().split("## Trade-off")[0])

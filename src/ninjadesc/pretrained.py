@@ -163,6 +163,9 @@ def _bench_cells(bench: Path, base: str) -> tuple[dict[str, Any], Path, dict[str
     if not res_file.is_file():
         raise NinjaError(f"{bench} has no results.json: finish the bench first (rerun it to resume)")
     res = read_json(res_file)
+    if res.get("model"):
+        raise NinjaError(f"the bench at {bench} benched {res['model']} (bench --model), which it did not train: "
+                         f"package the bench that trained it")
     if base not in res["bases"]:
         raise NinjaError(f"the bench at {bench} has no base {base!r}; it has {', '.join(res['bases'])}")
     lam = res["headline_lambda"]

@@ -29,6 +29,11 @@ config's attacker seed, against raw's attacker of that seed: :func:`.summary.mat
     OUT/<base>/subspace_m<m>/attack/             a fresh attacker on the descriptors recovered by subspace.recover
     OUT/<base>/subspace_m<m>/attack_<recovery>/  the same through each other recovery (the row's matrix)
 
+``--model RUN`` (a run folder or ``pretrained:NAME``) benches a NinjaDesc trained before instead of
+training one: its λ (from its config) is the one λ row, ``OUT/<base>/lam_<λ>/`` holds that row's cells
+and ``model.json`` (the model and its weights' SHA-256; a folder of another NinjaNet's cells is moved
+to ``.stale`` first), and nothing is trained. No ``--lams`` or ``--train-seeds`` with it.
+
 Extra attacker seeds (``--seeds 0,1,2``) add sibling cells ``attack_seed<s>/`` to the headline
 cells — raw, keypoints only and the default λ (``joint_stage.lam``) — in the same folder; every
 other cell has one attacker (the config's seed). Per-image SSIMs are averaged over seeds, and each

@@ -59,6 +59,10 @@ ATTACKS: dict[str, dict[str, Any]] = {
 SUBSPACE_DIMS = (2, 4)
 BASELINES = ("subspace",)
 
+# ``bench --model SPEC``: a trained NinjaDesc (a run folder or pretrained:NAME) benched as its λ's row
+# instead of training one; the row's folder records which model its cells measured
+MODEL_FILE = "model.json"
+
 
 def subspace_row(m: int) -> str:
     return f"subspace_m{m}"
@@ -161,7 +165,8 @@ class Cells:
                  cache_dir: str | Path | None = None, command: str = "", skip_bad: bool = False,
                  seeds: list[int] | None = None, sfm_dir: str | Path | None = None,
                  attacks: list[str] | None = None, faces: ImageSet | None = None, jobs: int = 1,
-                 train_seeds: list[int] | None = None, baselines: list[str] | None = None):
+                 train_seeds: list[int] | None = None, baselines: list[str] | None = None,
+                 model: str | None = None):
         from ninjadesc.bench.inputs import sfm_scenes
 
         self.cfg, self.images = cfg, images
@@ -192,6 +197,11 @@ class Cells:
         if jobs > 1 and d.enabled:
             raise NinjaError("--jobs runs cells side by side on one machine; under torchrun use --jobs 1")
         self.jobs = jobs
+        # a trained model benched as the one λ row (its λ is the only one; nothing is trained)
+        self.model = model
+        if model is not None and (len(self.lams) != 1 or len(self.bases) != 1 or train_seeds):
+            raise NinjaError("bench --model benches one trained model: its base and λ are the only ones, and it "
+                             "has no further training seeds")
         base_seed = cfg.runtime.seed
         self.seeds = list(dict.fromkeys([base_seed, *(seeds or [])]))  # the config's seed first, no repeats
         self.train_seeds = list(dict.fromkeys([base_seed, *(train_seeds or [])]))
@@ -218,11 +228,31 @@ class Cells:
         return self.out / base / (lam_name(lam) + train_suffix(train_seed, self.train_seeds[0]))
 
     def row_cell(self, base: str, row: str | float, train_seed: int | None = None) -> tuple[str, Path]:
-        """``(descriptor spec, cell folder)`` of a row: ``raw``, ``kponly`` or a λ (under ``train_seed``)."""
+        """``(descriptor spec, cell folder)`` of a row: ``raw``, ``kponly`` or a λ (under ``train_seed``;
+        with ``--model``, the model's spec and its row's folder)."""
         if row in ("raw", "kponly"):
             return f"{row}:{base}", self.out / base / str(row)
         run = self.run_dir(base, float(row), train_seed)
-        return str(run), run
+        return (self.model if self.model is not None else str(run)), run
+
+    def claim_model_row(self) -> None:
+        """With ``--model``: the λ row's folder holds the cells of this model. A folder that holds a
+        trained run, or another model's cells (other weights), is retired first, so that no cell of
+        another NinjaNet is read back as this model's."""
+        if self.model is None or not self.d.is_main:
+            return
+        from ninjadesc.pretrained import run_dir, sha256
+
+        want = {"model": self.model, "ninjanet_sha256": sha256(run_dir(self.model) / "ninjanet.safetensors")}
+        row = self.run_dir(self.bases[0], self.lams[0])
+        have = read_json(row / MODEL_FILE) if (row / MODEL_FILE).is_file() else None
+        if row.exists() and (have or {}).get("ninjanet_sha256") != want["ninjanet_sha256"]:
+            log.warning("bench: %s holds %s: moved to %s.stale", row,
+                        f"the cells of {have['model']} with other weights" if have else "a trained run's cells", row.name)
+            retire(row, self.out)
+        row.mkdir(parents=True, exist_ok=True)
+        self.base_cfg(self.bases[0]).save(row / "config.yaml")  # as every cell's folder has (see retire)
+        write_json(row / MODEL_FILE, want)
 
     def subspace_dims(self) -> list[int]:
         """The subspace baseline's dimensions (none without ``--baselines subspace``)."""
@@ -394,7 +424,7 @@ class Cells:
 
         scene = Path(scene)
         cfg, w = self.base_cfg(base), self.weights.get(base)
-        spec = f"raw:{base}" if key == "raw" else str(self.out / base / key)
+        spec = f"raw:{base}" if key == "raw" else (self.model or str(self.out / base / key))
         folder = self.out / base / key / kind / scene.name
         gt = scene / "gt_cameras" if (scene / "gt_cameras").is_dir() else None
 
@@ -447,7 +477,9 @@ class Cells:
         return self._stages12[1]
 
     def lams_to_train(self, base: str, train_seed: int | None = None) -> list[float]:
-        """The λs whose run (under ``train_seed``) is missing or stale."""
+        """The λs whose run (under ``train_seed``) is missing or stale (none with ``--model``)."""
+        if self.model is not None:
+            return []
         cfg = self.base_cfg(base, train_seed)
         return [lam for lam in self.lams
                 if not reusable(self.run_dir(base, lam, train_seed), "metrics.json", lam_config(cfg, lam), LAM_SECTIONS)]
@@ -467,7 +499,8 @@ class Cells:
         data.cfg = lcfg
         theta, phi = copy.deepcopy(theta0), copy.deepcopy(phi0)
         if self.d.is_main:
-            if (run / "metrics.json").is_file():  # finished but stale: it and its attacks start afresh
+            # finished but stale, or a --model's cells: it and its attacks start afresh
+            if (run / "metrics.json").is_file() or (run / MODEL_FILE).is_file():
                 log.warning("bench: %s is stale: retrained; the old run is in %s.stale", run, run.name)
                 retire(run, self.out)
             run.mkdir(parents=True, exist_ok=True)

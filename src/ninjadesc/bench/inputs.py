@@ -98,6 +98,8 @@ def check_inputs(b: Cells) -> None:
         except NinjaError as e:
             # the bench names each base's file: --weights NAME=FILE
             raise NinjaError(f"--bases {base}: {str(e).replace('--weights FILE', f'--weights {base}=FILE')}") from e
+    if b.model is not None:
+        check_model(b)
     if not b.sequences:
         raise NinjaError("no sequence folders given (--sequences DIR, repeatable)")
     read_sequence_roots(b.sequences)
@@ -120,3 +122,22 @@ def check_inputs(b: Cells) -> None:
                              f"{b.cfg.subspace.database} are test photos; the decoys must come from other photos")
     for scene in b.sfm_scenes:
         check_scene(b.cfg, scene)
+
+
+def check_model(b: Cells) -> None:
+    """``--model``: a NinjaDesc of the bench's base that never saw the test photos, and no attack it cannot take."""
+    from ninjadesc.evaluation.attack import check_run_photos
+    from ninjadesc.evaluation.spec import resolve
+    from ninjadesc.pretrained import run_dir
+
+    desc = resolve(b.model, b.weights.get(b.bases[0]))  # a missing folder, an unknown name, a bad checksum
+    if desc.kind != "run":
+        raise NinjaError(f"--model takes a training run folder or pretrained:NAME, got {b.model!r} (raw:, kponly: "
+                         f"and the other descriptors are rows of every bench already)")
+    if desc.base.name != b.bases[0]:
+        raise NinjaError(f"--model {b.model} is a NinjaDesc of {desc.base.name}, not of --bases {b.bases[0]}: "
+                         f"drop --bases or name its base")
+    check_run_photos(desc.run, b.images["test"])
+    if "adaptive" in b.attack_names and not (run_dir(b.model) / "inversion.safetensors").is_file():
+        raise NinjaError(f"--attacks adaptive fine-tunes a run's co-trained adversary, which {b.model} does not "
+                         f"ship: drop adaptive from --attacks")

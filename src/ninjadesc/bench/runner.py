@@ -25,6 +25,7 @@ class Bench(Cells):
         t0 = time.perf_counter()
         check_inputs(self)
         self.out.mkdir(parents=True, exist_ok=True)
+        self.claim_model_row()
         self.did_work |= execute(self, self.plan())
         per_base = collect(self)
         from ninjadesc.report.bench_report import write_report
@@ -58,7 +59,7 @@ class Bench(Cells):
         for base in self.bases:
             w, root = self.weights.get(base), self.out / base
             rows = [(f"raw:{base}", f"raw:{base}", root / "raw" / "attack")]
-            rows += [(f"{base} {lam_name(lam)}", str(root / lam_name(lam)), root / lam_name(lam) / "attack")
+            rows += [(f"{base} {lam_name(lam)}", self.row_cell(base, lam)[0], root / lam_name(lam) / "attack")
                      for lam in self.lams]
             rows += [(f"kponly:{base}", f"kponly:{base}", root / "kponly" / "attack")]
             targets, by_key = score_attackers(faces, [(k, resolve(spec, w), cell) for k, spec, cell in rows],

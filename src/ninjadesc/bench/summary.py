@@ -79,7 +79,9 @@ def collect(b: Cells) -> dict[str, Any]:
                 r = b.run_dir(base, lam, ts)
                 runs.append({"train_seed": ts, "train": read_json(r / "metrics.json"), "attack": direct(r, [s0]),
                              "utility": read_json(r / "utility" / "metrics.json")})
-            lam_rows[lam] = {"utility": read_json(run / "utility" / "metrics.json"), "train": read_json(run / "metrics.json"),
+            # a --model row was not trained here: it has no training record
+            train = read_json(run / "metrics.json") if b.model is None else {}
+            lam_rows[lam] = {"utility": read_json(run / "utility" / "metrics.json"), "train": train,
                              "attack": direct(run, b.seeds_for(lam)), "matrix": matrix(run, lam),
                              "train_seed_runs": runs}
         per_base[base].update({"mean-image": {"attack": [load_attack(b.mean_dir())]}, "lams": lam_rows,
@@ -248,7 +250,7 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                            "lams": bench.lams, "command": bench.command, "environment": environment(),
                            "images": {k: len(v) for k, v in bench.images.items()},
                            "sequences": ", ".join(map(str, bench.sequences)), "config": bench.cfg.to_dict(),
-                           "baselines": bench.baselines}
+                           "baselines": bench.baselines, "model": bench.model}
     total = 0.0
     mean_wall = 0.0
     for base, b in per_base.items():
@@ -269,8 +271,8 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
             rows[lam_name(lam)] = {"lambda": lam, **att, **util, **seeds_row,
                                    **matrix_row(r["attack"][0], r.get("matrix"), raw0, floors0, seed),
                                    "train_wall_s": r["train"].get("wall_s"),
-                                   "adversary_val_ssim": _selected(r["train"]["stages"]["stage3_joint"]).get(
-                                       "val_adversary_ssim"),
+                                   "adversary_val_ssim": _selected(r["train"].get("stages", {}).get(
+                                       "stage3_joint", {"history": []})).get("val_adversary_ssim"),
                                    "stage3_selected_epoch": r["train"].get("stage3_selected_epoch")}
         for m, r in (b.get("subspace") or {}).items():
             # the baseline: its attacks are the recoveries (direct: the config's, subspace.recover)
@@ -294,7 +296,7 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
         walls += [v.get("train_wall_s") or 0 for v in rows.values()]
         walls += [(b["raw"]["utility"] or {}).get("seconds", 0)] + [r["utility"].get("seconds", 0)
                                                                    for r in b["lams"].values()]
-        st = b["lams"][next(iter(b["lams"]))]["train"]["stages"] if b["lams"] else {}
+        st = b["lams"][next(iter(b["lams"]))]["train"].get("stages", {}) if b["lams"] else {}
         walls += [st.get(k, {}).get("seconds", 0) for k in ("stage1_utility", "stage2_inversion")]
         # the attack matrix (direct is already counted) and the SfM / localisation cells
         walls += [a.get("wall_s") or 0 for v in rows.values() for n, a in (v.get("attacks") or {}).items()

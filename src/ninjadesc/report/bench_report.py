@@ -320,6 +320,9 @@ def write_report(results: dict[str, Any], per_base: dict[str, Any], bench) -> No
               f"{results['attack_seeds']} for raw, keypoints only and the default λ = {results['headline_lambda']:g}, "
               f"seed {results['seed']} elsewhere. Intervals: paired bootstrap over the test photos (10,000 "
               f"resamples, per-image SSIM averaged over attacker seeds).")
+    if results.get("model"):
+        budget += (f" The λ = {results['headline_lambda']:g} row is `{results['model']}`, trained before this bench "
+                   f"(--model): its cells attack and match that NinjaNet; no training was timed here.")
     ts = results.get("train_seeds") or [results["seed"]]
     if len(ts) > 1:
         budget += (f" Every λ was trained under {len(ts)} training seeds {ts}, and each λ row (privacy and "

@@ -58,7 +58,7 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
              "MMA@3, % of raw | FPR95 % |", "|---|---|---|---|---|---|",
              f"| raw {name} | {raw['ssim']:.3f}{_ci(raw.get('ssim_ci'), '{:.3f}')} | 0 % | 0 % | 100 %"
              f"{'' if raw_mma is None else f' ({100 * raw_mma:.1f})'} | {_pct(_x100(raw.get('fpr95')), '{:.1f}')} |",
-             f"| **NinjaDesc, the default (λ = {lam:g})** | **{ninja['ssim']:.3f}**{_ci(ninja.get('ssim_ci'), '{:.3f}')} "
+             f"| **NinjaDesc, {_model_name(results.get('model'))}(λ = {lam:g})** | **{ninja['ssim']:.3f}**{_ci(ninja.get('ssim_ci'), '{:.3f}')} "
              f"| **{_pct(ninja.get('gap_closed_pct'))} %**{_ci(ninja.get('gap_closed_ci_pct'), '{:.0f}')} "
              f"| **{_pct(wc.get('gap_closed'))} %**{_ci(wc.get('ci'), '{:.0f}')}"
              f"{worst_attack} "
@@ -75,8 +75,10 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
     note = (f"Fresh {arch} attackers trained from scratch for {a['steps']:,} steps on the {im['train']} "
             f"training photos, selected on the {im['val']} validation photos, scored on the {im['test']} test "
             f"photos at {results['config']['images']['size']} px (`{results['preset']}` preset). Raw, the floor and "
-            f"the default have {n_seeds}"
+            f"{'NinjaDesc' if results.get('model') else 'the default'} have {n_seeds}"
             + (f", the default {len(train_seeds)} training seeds" if len(train_seeds) > 1 else ", one training seed")
+            + (f" (`{results['model']}` was trained before the bench, which attacked and matched it)"
+               if results.get("model") else "")
             + ". Intervals: 95 % paired bootstrap over the test photos"
             + (" and training seeds" if len(train_seeds) > 1 else "")
             + "; the worst case is each attack at attacker seed "
@@ -86,7 +88,39 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
                "descriptor per subspace (the nearest real descriptor, or the densest projection of several), and "
                "their worst case is over a fresh attacker after each recovery and raw's attacker on the recovered "
                "descriptors." if any(k.startswith("subspace_m") for k in rows) else ""))
+    subs = sorted((rows[k] for k in rows if k.startswith("subspace_m")), key=lambda x: x["subspace_dim"])
+    if subs:
+        note += "\n\n" + " ".join(_against_baseline(ninja, x) for x in subs) + "\n"
     return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def _against_baseline(ninja: dict[str, Any], x: dict[str, Any]) -> str:
+    """Which of NinjaDesc and one subspace row is ahead, on worst-case privacy and MMA@3 (% of raw):
+    one is ahead only where it is at least as good on both axes; otherwise they trade one for the other."""
+    wn, wx = (ninja.get("worst_case") or {}).get("gap_closed"), (x.get("worst_case") or {}).get("gap_closed")
+    un, ux = _share(ninja), _share(x)
+    m = x["subspace_dim"]
+    if None in (wn, wx, un, ux):
+        return f"The m = {m} subspaces lack a worst case or an MMA@3 to compare."
+    figures = (f"{wn:.0f} % against {wx:.0f} % of the gap closed in the worst case, {un:.1f} % against "
+               f"{ux:.1f} % of raw MMA@3")
+    cn, cx = (ninja.get("worst_case") or {}).get("ci"), (x.get("worst_case") or {}).get("ci")
+    overlap = bool(cn and cx and cn[0] <= cx[1] and cx[0] <= cn[1])
+    tie = " (their worst-case intervals overlap)" if overlap else ""
+    if wn >= wx and un >= ux:
+        return f"NinjaDesc is ahead of the m = {m} subspaces on both axes: {figures}{tie}."
+    if wx >= wn and ux >= un:
+        return f"The m = {m} subspaces are ahead of NinjaDesc on both axes: {figures}{tie}."
+    more = "NinjaDesc hides" if wn > wx else f"the m = {m} subspaces hide"
+    return (f"Against the m = {m} subspaces neither is ahead on both axes: {more} more and match less "
+            f"({figures}){tie}; at matched utility it takes a NinjaDesc point of that MMA@3 to tell.")
+
+
+def _model_name(model: str | None) -> str:
+    """How the NinjaDesc row names its model: the default trained by the bench, or the one it was given."""
+    if not model:
+        return "the default "
+    return f"packaged `{model}`, " if model.startswith("pretrained:") else f"`{model}`, "
 
 
 def _baseline_line(x: dict[str, Any], base: str) -> str:
