@@ -34,6 +34,13 @@ def shared_path(*parts: str) -> Path:
     return p
 
 
+def bench_args(photo_sets, sequences, out, *extra: str) -> list[str]:
+    """``ninjadesc bench`` on the small photo folders and sequences, writing ``out`` (its last two
+    arguments, so that a test can swap them), with ``extra`` options."""
+    return ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), *extra, "--out", str(out)]
+
+
 @pytest.fixture
 def shared():
     return shared_path

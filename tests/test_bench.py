@@ -588,10 +588,11 @@ def test_bench_a_trained_model_without_training(photo_sets, sequences, tmp_path)
     from ninjadesc.pretrained import run_dir, sha256
     from ninjadesc.report.tables import results_table
 
+    from conftest import bench_args
+
     out = tmp_path / "b"
-    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
-            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--model", "pretrained:sift",
-            "--attacks", "direct,inverse-mlp", "--preset", "tiny", "--out", str(out)]
+    args = bench_args(photo_sets, sequences, out, "--model", "pretrained:sift", "--attacks", "direct,inverse-mlp",
+                      "--preset", "tiny")
     r = CliRunner().invoke(cli, args)
     assert r.exit_code == 0, r.output
     res = json.loads((out / "results.json").read_text())

@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import bench_args
 
 from ninjadesc.cli import cli
 from ninjadesc.features.featurefile import read_features
@@ -20,9 +21,7 @@ def models(photo_sets, sequences, tmp_path_factory):
     """A tiny bench packaged as ``pretrained:tiny`` under a models root (``$NINJADESC_PRETRAINED``)."""
     tmp = tmp_path_factory.mktemp("pretrained")
     bench = tmp / "bench"
-    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
-            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--lams", "1.0",
-            "--preset", "tiny", "--set", "joint_stage.lam=1.0", "--out", str(bench)]
+    args = bench_args(photo_sets, sequences, bench, "--lams", "1.0", "--preset", "tiny", "--set", "joint_stage.lam=1.0")
     r = CliRunner().invoke(cli, args)
     assert r.exit_code == 0, r.output
     root = tmp / "models"

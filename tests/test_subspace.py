@@ -236,3 +236,23 @@ def test_subspace_attack_refuses_test_photos_in_either_database(photo_sets, tmp_
     leaky = ImageSet(tr.names + ["renamed.png"], tr.paths + te.paths[:1])
     with pytest.raises(NinjaError, match="attacker's database"):
         attacker_database(leaky, build_base("sift"), None, exclude=set(te.by_content()))
+
+
+@pytest.mark.parametrize("decoys", [2, 3])
+def test_subspaces_sharing_decoys_have_their_exact_distance(decoys):
+    """Two liftings that drew the same two decoys share a direction: the Schur complement is singular,
+    and float32 rounding can leave it just below zero, where a Cholesky solve fails. The distance is
+    still the least-squares one (here 0: both subspaces hold the shared decoys)."""
+    db = [_unit(decoys, seed=5)]
+    a, b = lift(_unit(40, seed=1), "hybrid", 4, db, 1), lift(_unit(30, seed=2), "hybrid", 4, db, 2)
+    got = subspace_distances(a, b, chunk=7).double().numpy()
+    ca, A = unpack(a.double())
+    cb, B = unpack(b.double())
+    for i in range(40):
+        for j in range(30):
+            M = torch.cat([A[i], -B[j]]).numpy().T
+            y = (cb[j] - ca[i]).numpy()
+            x = np.linalg.lstsq(M, y, rcond=None)[0]
+            assert got[i, j] == pytest.approx(float(np.sum((M @ x - y) ** 2)), abs=2e-5)
+    if decoys == 2:  # every pair shares both decoys
+        assert got.max() < 1e-5

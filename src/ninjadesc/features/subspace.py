@@ -38,6 +38,9 @@ from ninjadesc.utils import NinjaError, make_generator
 
 KINDS = ("random", "adversarial", "hybrid", "sub-adversarial", "sub-hybrid")
 RIDGE = 1e-10  # added to the Schur complement in subspace_distances (float64)
+# eigenvalues of the Schur complement below this count as zero (a direction both subspaces share):
+# the float32 bases' rounding (~1e-7) can push an exact zero below zero, where Cholesky fails
+PINV_TOL = 1e-5
 
 
 def pack(anchor: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
@@ -144,14 +147,27 @@ def subspace_distances(a: torch.Tensor, b: torch.Tensor, chunk: int = 256) -> to
         G = torch.einsum("nmd,jkd->njmk", A[sl], B)  # (n, M, m, k)
         w = v - torch.einsum("njmk,njm->njk", G, u)
         # S is symmetric with eigenvalues in [0, 1]; a zero one (a direction shared by both
-        # subspaces) has w ⟂ it, so a tiny ridge solves it as the pseudo-inverse would
-        # (the k × k solve in float64, where the ridge costs nothing measurable)
+        # subspaces, e.g. two decoys both liftings drew) has w ⟂ it, so a tiny ridge solves it as
+        # the pseudo-inverse would (the k × k solve in float64, where the ridge costs nothing
+        # measurable); where rounding left S not positive definite, the pseudo-inverse itself
         G, w = G.double(), w.double()
         S = eye - torch.einsum("njmk,njml->njkl", G, G) + RIDGE * eye
-        sw = torch.cholesky_solve(w[..., None], torch.linalg.cholesky(S))[..., 0]
+        L, info = torch.linalg.cholesky_ex(S)
+        sw = torch.cholesky_solve(w[..., None], L)[..., 0]
+        bad = info != 0
+        if bad.any():
+            sw[bad] = _pinv_solve(S[bad], w[bad])
         w, sw = w.float(), sw.float()
         out[sl] = (c2 - u.square().sum(-1) - (w * sw).sum(-1)).clamp_min(0)
     return out
+
+
+def _pinv_solve(S: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``S⁺ w`` for symmetric ``S (..., k, k)`` with eigenvalues in [0, 1], those below
+    :data:`PINV_TOL` taken as zero; ``w (..., k)``."""
+    lam, Q = torch.linalg.eigh(S)
+    inv = torch.where(lam > PINV_TOL, 1.0 / lam.clamp_min(PINV_TOL), torch.zeros_like(lam))
+    return torch.einsum("...ij,...j->...i", Q, inv * torch.einsum("...ji,...j->...i", Q, w))
 
 
 def point_subspace_distances(p: torch.Tensor, b: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
