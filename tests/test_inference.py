@@ -548,3 +548,17 @@ def test_a_run_spec_encodes_with_the_precision_asked(run_folder, bf16_hardware):
         assert got.shape == x.shape and err < tol and (err > 1e-4) == (path == "bf16")
         assert d.encode(x[:0]).shape == (0, 128)
     assert torch.equal(resolve("raw:sift", precision="bf16").encode(x), x)  # no NinjaNet, nothing to fold
+
+
+def test_autocast_takes_a_device_or_its_name():
+    """The audit and the demo pass the device by name ("cpu"): under bf16 autocast (a CPU with native
+    bf16, runtime.amp auto) that must run as it does with a torch.device."""
+    from ninjadesc.utils import amp_dtype, autocast
+
+    for dev in ("cpu", torch.device("cpu")):
+        with autocast(dev, torch.bfloat16):
+            y = torch.ones(4, 4) @ torch.ones(4, 4)
+        assert y.dtype == torch.bfloat16
+        with autocast(dev, None):
+            assert (torch.ones(2, 2) @ torch.ones(2, 2)).dtype == torch.float32
+        assert amp_dtype("bf16", dev) == torch.bfloat16 and amp_dtype("off", dev) is None

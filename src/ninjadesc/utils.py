@@ -69,8 +69,9 @@ def cpu_supports_bf16() -> bool:
     return any(f in flags for f in ("avx512_bf16", "amx_bf16"))
 
 
-def amp_dtype(mode: str, device: torch.device) -> torch.dtype | None:
+def amp_dtype(mode: str, device: torch.device | str) -> torch.dtype | None:
     """The autocast dtype for ``mode`` (auto | bf16 | off), or None for plain fp32."""
+    device = torch.device(device)
     if mode == "off":
         return None
     if mode not in ("auto", "bf16"):
@@ -82,10 +83,11 @@ def amp_dtype(mode: str, device: torch.device) -> torch.dtype | None:
     return None
 
 
-def autocast(device: torch.device, dtype: torch.dtype | None):
+def autocast(device: torch.device | str, dtype: torch.dtype | None):
+    """``torch.autocast`` to ``dtype`` on ``device`` (a device or its name, e.g. "cpu"); None: plain fp32."""
     if dtype is None:
         return contextlib.nullcontext()
-    return torch.autocast(device_type=device.type, dtype=dtype)
+    return torch.autocast(device_type=torch.device(device).type, dtype=dtype)
 
 
 # --------------------------------------------------------------------------- files
