@@ -27,8 +27,9 @@ def test_the_readme_and_results_tables_are_those_of_the_checked_in_results():
 
 
 def test_the_baseline_sentence_names_who_is_ahead_only_on_both_axes():
-    """The sentence under a table with subspace rows: one method is ahead only where it is at least as
-    good in worst-case gap closed and in MMA@3 (% of raw); otherwise the two trade, and it says so."""
+    """The sentence under a table with subspace rows: within a point of MMA@3 (% of raw) the utility is
+    matched and the worst case decides (a tie where the intervals overlap); further apart one method is
+    ahead only where it is at least as good on both axes, otherwise the two trade, and it says so."""
     from ninjadesc.report.tables import _against_baseline
 
     def row(gap, ci, mma_change, m=None):
@@ -37,10 +38,14 @@ def test_the_baseline_sentence_names_who_is_ahead_only_on_both_axes():
 
     ninja = row(35.0, [33.0, 37.0], -2.4)
     ahead = _against_baseline(ninja, row(20.0, [18.0, 22.0], -40.0, 2))
-    assert ahead.startswith("NinjaDesc is ahead of the m = 2 subspaces on both axes: 35 % against 20 %")
+    assert ahead.startswith("NinjaDesc is ahead of the m = 2 subspaces on both axes (35 % [33, 37] against 20 %")
     assert "97.6 % against 60.0 %" in ahead and "overlap" not in ahead
-    behind = _against_baseline(ninja, row(36.0, [34.0, 38.0], -1.0, 4))
+    behind = _against_baseline(ninja, row(36.0, [34.0, 38.0], 0.0, 4))
     assert behind.startswith("The m = 4 subspaces are ahead of NinjaDesc") and "intervals overlap" in behind
     trade = _against_baseline(ninja, row(60.0, [55.0, 65.0], -40.0, 4))
-    assert "neither is ahead" in trade and "the m = 4 subspaces hide more" in trade
+    assert "neither is ahead" in trade and "the m = 4 subspaces hide more and match less" in trade
+    matched = _against_baseline(ninja, row(52.0, [50.0, 54.0], -2.6, 4))  # 0.2 points of MMA@3 apart
+    assert matched.startswith("At matched utility the m = 4 subspaces hide more (35 % [33, 37] against 52 %")
+    tie = _against_baseline(ninja, row(33.0, [31.0, 34.0], -2.1, 2))
+    assert tie.startswith("At matched utility neither NinjaDesc nor the m = 2 subspaces hide more")
     assert "lack a worst case" in _against_baseline(ninja, row(None, None, -40.0, 2))

@@ -94,25 +94,37 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
     return "\n".join(lines) + "\n\n" + note + "\n"
 
 
+# MMA@3 shares (% of raw) this close count as matched utility: over three training seeds the
+# default's share on the test sequences spanned 97.3–98.1 %, so a smaller difference ranks nothing
+MATCHED_MMA = 1.0
+
+
 def _against_baseline(ninja: dict[str, Any], x: dict[str, Any]) -> str:
-    """Which of NinjaDesc and one subspace row is ahead, on worst-case privacy and MMA@3 (% of raw):
-    one is ahead only where it is at least as good on both axes; otherwise they trade one for the other."""
+    """Which of NinjaDesc and one subspace row is ahead, on worst-case privacy and MMA@3 (% of raw).
+    Within :data:`MATCHED_MMA` points of MMA@3 the utility counts as matched and the worst case
+    decides (a tie where the intervals overlap); otherwise one is ahead only where it is at least as
+    good on both axes, else the two trade one for the other."""
     wn, wx = (ninja.get("worst_case") or {}).get("gap_closed"), (x.get("worst_case") or {}).get("gap_closed")
     un, ux = _share(ninja), _share(x)
     m = x["subspace_dim"]
     if None in (wn, wx, un, ux):
         return f"The m = {m} subspaces lack a worst case or an MMA@3 to compare."
-    figures = (f"{wn:.0f} % against {wx:.0f} % of the gap closed in the worst case, {un:.1f} % against "
-               f"{ux:.1f} % of raw MMA@3")
     cn, cx = (ninja.get("worst_case") or {}).get("ci"), (x.get("worst_case") or {}).get("ci")
+    figures = (f"{wn:.0f} %{_ci(cn, '{:.0f}')} against {wx:.0f} %{_ci(cx, '{:.0f}')} of the gap closed in the "
+               f"worst case, at {un:.1f} % against {ux:.1f} % of raw MMA@3")
     overlap = bool(cn and cx and cn[0] <= cx[1] and cx[0] <= cn[1])
+    if abs(un - ux) <= MATCHED_MMA:
+        if overlap:
+            return f"At matched utility neither NinjaDesc nor the m = {m} subspaces hide more ({figures})."
+        who = "NinjaDesc hides" if wn > wx else f"the m = {m} subspaces hide"
+        return f"At matched utility {who} more ({figures})."
     tie = " (their worst-case intervals overlap)" if overlap else ""
     if wn >= wx and un >= ux:
-        return f"NinjaDesc is ahead of the m = {m} subspaces on both axes: {figures}{tie}."
+        return f"NinjaDesc is ahead of the m = {m} subspaces on both axes ({figures}){tie}."
     if wx >= wn and ux >= un:
-        return f"The m = {m} subspaces are ahead of NinjaDesc on both axes: {figures}{tie}."
-    more = "NinjaDesc hides" if wn > wx else f"the m = {m} subspaces hide"
-    return (f"Against the m = {m} subspaces neither is ahead on both axes: {more} more and match less "
+        return f"The m = {m} subspaces are ahead of NinjaDesc on both axes ({figures}){tie}."
+    more = "NinjaDesc hides more and matches" if wn > wx else f"the m = {m} subspaces hide more and match"
+    return (f"Against the m = {m} subspaces neither is ahead on both axes: {more} less "
             f"({figures}){tie}; at matched utility it takes a NinjaDesc point of that MMA@3 to tell.")
 
 
@@ -120,7 +132,7 @@ def _model_name(model: str | None) -> str:
     """How the NinjaDesc row names its model: the default trained by the bench, or the one it was given."""
     if not model:
         return "the default "
-    return f"packaged `{model}`, " if model.startswith("pretrained:") else f"`{model}`, "
+    return f"packaged `{model}` " if model.startswith("pretrained:") else f"`{model}` "
 
 
 def _baseline_line(x: dict[str, Any], base: str) -> str:
