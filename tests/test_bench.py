@@ -607,7 +607,7 @@ def test_bench_a_trained_model_without_training(photo_sets, sequences, tmp_path)
     row = res["bases"]["sift"]["rows"]["lam_10"]
     assert row["train_wall_s"] is None and set(row["attacks"]) == {"direct", "inverse-mlp"}
     assert row["worst_case"]["ssim"] == max(a["ssim"] for a in row["attacks"].values())
-    assert "packaged `pretrained:sift`, (λ = 10)" in results_table(res)
+    assert "packaged `pretrained:sift` (λ = 10)" in results_table(res)
     assert "pretrained:sift" in (out / "report.md").read_text()
 
     r = CliRunner().invoke(cli, args)
