@@ -59,8 +59,9 @@ class Bench(Cells):
         for base in self.bases:
             w, root = self.weights.get(base), self.out / base
             rows = [(f"raw:{base}", f"raw:{base}", root / "raw" / "attack")]
-            rows += [(f"{base} {lam_name(lam)}", self.row_cell(base, lam)[0], root / lam_name(lam) / "attack")
-                     for lam in self.lams]
+            for lam in self.lams:  # the run folder, or the --model's spec and its row's folder
+                spec, folder = self.row_cell(base, lam)
+                rows.append((f"{base} {lam_name(lam)}", spec, folder / "attack"))
             rows += [(f"kponly:{base}", f"kponly:{base}", root / "kponly" / "attack")]
             targets, by_key = score_attackers(faces, [(k, resolve(spec, w), cell) for k, spec, cell in rows],
                                               self.base_cfg(base), self.d.device, self.cache_dir, self.skip_bad)

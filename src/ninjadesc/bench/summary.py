@@ -114,8 +114,8 @@ SFM_KEYS = {"sfm": ("n_images", "registered_images", "points3d", "observations",
 
 def _selected(stage: dict[str, Any]) -> dict[str, Any]:
     """The history row of the epoch a stage selected (its best), not simply its last."""
-    hist = stage["history"]
-    if not hist:  # a λ = 0 cell has no joint stage
+    hist = stage.get("history")
+    if not hist:  # a λ = 0 cell has no joint stage, a --model row no training record
         return {}
     best = stage.get("best_epoch", len(hist) - 1)
     return next((h for h in hist if h["epoch"] == best), hist[-1])
@@ -271,8 +271,8 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
             rows[lam_name(lam)] = {"lambda": lam, **att, **util, **seeds_row,
                                    **matrix_row(r["attack"][0], r.get("matrix"), raw0, floors0, seed),
                                    "train_wall_s": r["train"].get("wall_s"),
-                                   "adversary_val_ssim": _selected(r["train"].get("stages", {}).get(
-                                       "stage3_joint", {"history": []})).get("val_adversary_ssim"),
+                                   "adversary_val_ssim": _selected(r["train"].get("stages", {}).get("stage3_joint", {})).get(
+                                       "val_adversary_ssim"),
                                    "stage3_selected_epoch": r["train"].get("stage3_selected_epoch")}
         for m, r in (b.get("subspace") or {}).items():
             # the baseline: its attacks are the recoveries (direct: the config's, subspace.recover)

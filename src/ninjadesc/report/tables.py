@@ -54,6 +54,7 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
     name = base.upper() if base == "sift" else base
     worst_attack = f" ({wc['attack']})" if wc.get("attack") else ""
     raw_mma = raw.get("mma@3")
+    subs = sorted((rows[k] for k in rows if k.startswith("subspace_m")), key=lambda x: x["subspace_dim"])
     lines = [f"| descriptor | attacker SSIM ↓ | gap closed, direct attack | gap closed, {worst_name} | "
              "MMA@3, % of raw | FPR95 % |", "|---|---|---|---|---|---|",
              f"| raw {name} | {raw['ssim']:.3f}{_ci(raw.get('ssim_ci'), '{:.3f}')} | 0 % | 0 % | 100 %"
@@ -63,8 +64,7 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
              f"| **{_pct(wc.get('gap_closed'))} %**{_ci(wc.get('ci'), '{:.0f}')}"
              f"{worst_attack} "
              f"| **{_pct(_share(ninja), '{:.1f}')} %** | {_pct(_x100(ninja.get('fpr95')), '{:.1f}')} |",
-             *(_baseline_line(rows[k], base) for k in sorted(
-                 (k for k in rows if k.startswith("subspace_m")), key=lambda k: rows[k]["subspace_dim"])),
+             *(_baseline_line(x, base) for x in subs),
              f"| the floor: {floor_name} | {floor['ssim']:.3f}{_ci(floor.get('ssim_ci'), '{:.3f}')} | 100 % | 100 % "
              "| – | – |"]
     a = results["config"]["attack"]
@@ -87,8 +87,7 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
             + (" Subspace rows match with the subspace-to-subspace distance; their attacker first recovers one "
                "descriptor per subspace (the nearest real descriptor, or the densest projection of several), and "
                "their worst case is over a fresh attacker after each recovery and raw's attacker on the recovered "
-               "descriptors." if any(k.startswith("subspace_m") for k in rows) else ""))
-    subs = sorted((rows[k] for k in rows if k.startswith("subspace_m")), key=lambda x: x["subspace_dim"])
+               "descriptors." if subs else ""))
     if subs:
         note += "\n\n" + " ".join(_against_baseline(ninja, x) for x in subs) + "\n"
     return "\n".join(lines) + "\n\n" + note + "\n"
