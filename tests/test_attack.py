@@ -166,6 +166,36 @@ def test_database_attack_modes_end_to_end(mode, ninja_run, splits, tiny_cfg, tmp
         assert m["distance_vs_k"]["1"] == pytest.approx(nn_m["estimate_distance"]["nn"])
 
 
+def test_a_smaller_ninjadesc_trains_and_is_attacked_in_its_own_dimension(splits, tiny_cfg, tmp_path):
+    """``ninja.out_dim = 32``: the three stages train a 128 → 32 NinjaNet (Ψ maps 32 → 128), the
+    run's attackers take 32 channels, the learned inverse maps back to 128-D SIFT for raw SIFT's
+    attacker, and the run converts feature files to 32-D."""
+    from ninjadesc.evaluation.spec import load_run
+    from ninjadesc.features.featurefile import read_features
+    from ninjadesc.training.train import main
+
+    cfg = tiny_cfg.with_overrides({"ninja.out_dim": 32, "ninja.residual": True, "joint_stage.inverse_ratio": 0.3})
+    run = tmp_path / "run"
+    main(cfg, splits["train"], splits["val"], run, DistInfo())
+    _, base, net = load_run(run)
+    assert net.reduces and net(torch.nn.functional.normalize(torch.rand(5, 128), dim=1)).shape == (5, 32)
+    m = run_attack(tiny_cfg, resolve(str(run)), splits["train"], splits["val"], splits["test"], tmp_path / "d",
+                   DistInfo())
+    assert m["in_channels"] == 32 and 0 < m["ssim"] < 1
+    inv = run_attack(tiny_cfg, resolve(str(run)), splits["train"], splits["val"], splits["test"], tmp_path / "i",
+                     DistInfo(), mode="inverse-mlp")
+    assert inv["estimate_distance"]["inverse-mlp"] < inv["random_database_distance"]
+    assert inv["ninjadesc_distance"] is None  # NinjaDesc and SIFT live in spaces of other sizes
+    r = CliRunner().invoke(cli, ["extract", "--images", str(splits["test"].paths[0].parent), "--base", "sift",
+                                 "--preset", "tiny", "--out", str(tmp_path / "f.h5")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, ["convert", "--run", str(run), "--features", str(tmp_path / "f.h5"),
+                                 "--out", str(tmp_path / "nd.h5")])
+    assert r.exit_code == 0, r.output
+    feats, attrs = read_features(tmp_path / "nd.h5")
+    assert feats and all(f.descriptors.shape[1] == 32 for f in feats.values()) and attrs["ninjanet"]
+
+
 def test_adaptive_attack_starts_from_the_co_trained_adversary(ninja_run, splits, tiny_cfg, tmp_path):
     from ninjadesc.engine import load_weights
     from ninjadesc.inverter import InversionBudget, predict

@@ -28,6 +28,10 @@ def trained_like(seed: int = 0, **kw) -> NinjaNet:
             net(F.normalize(torch.randn(256, net.dim) + 0.5, dim=1))
         if net.residual:
             net.gate.fill_(0.8)
+        if net.reduces:  # its own generator: the other nets' weights stay as they were
+            g = torch.Generator().manual_seed(seed)
+            net.fit_skip(F.normalize(torch.randn(512, net.dim, generator=g) * torch.linspace(2, 0.1, net.dim) + 0.3,
+                                     dim=1))
         net.pre[2].weight.uniform_(0.5, 2.0)
         net.pre[2].bias.uniform_(-0.3, 0.3)
     return net.eval()
@@ -44,7 +48,7 @@ def run_folder(tmp_path):
 
 
 @pytest.mark.parametrize("kw", [{}, {"residual": True}, {"n_blocks": 2, "hidden": 64},
-                                {"hidden": 512}])
+                                {"hidden": 512}, {"residual": True, "out_dim": 32}])
 def test_folded_equals_ninjanet_in_fp32(kw):
     net = trained_like(**kw)
     folded = FoldedNinjaNet.from_ninjanet(net, "fp32", chunk_rows=300)
@@ -58,7 +62,9 @@ def test_folded_equals_ninjanet_in_fp32(kw):
     n_lin = sum(isinstance(m, torch.nn.Linear) for m in net.modules())
     macs = sum(m.in_features * m.out_features for m in net.modules() if isinstance(m, torch.nn.Linear))
     layers = fold(net)
-    assert len(layers) == {(): 5, ("residual",): 5, ("hidden", "n_blocks"): 7, ("hidden",): 7}[tuple(sorted(kw))]
+    assert len(layers) == {(): 5, ("residual",): 5, ("hidden", "n_blocks"): 7, ("hidden",): 7,
+                           ("out_dim", "residual"): 7}[tuple(sorted(kw))]  # 256→32→256 is cheaper kept apart
+    assert ref.shape == (1000, kw.get("out_dim", 128))
     assert len(layers) <= n_lin
     assert sum(w.shape[0] * w.shape[1] for w, _, _ in layers) <= macs
 
@@ -95,7 +101,16 @@ def cpu_residual_run(tmp_path):
     return run
 
 
-@pytest.mark.parametrize("which", ["run_folder", "cpu_residual_run"])
+@pytest.fixture
+def reduced_run(tmp_path):
+    """A run folder of a residual NinjaNet with a 32-D output (its skip path a PCA projection)."""
+    from ninjadesc.config import get_preset
+
+    cfg = get_preset("tiny").with_overrides({"ninja.residual": True, "ninja.out_dim": 32})
+    return write_run(tmp_path / "reduced_run", trained_like(6, residual=True, out_dim=32), cfg)
+
+
+@pytest.mark.parametrize("which", ["run_folder", "cpu_residual_run", "reduced_run"])
 def test_onnx_export_matches_pytorch_under_onnxruntime(which, request, tmp_path, photo_sets):
     ort = pytest.importorskip("onnxruntime")
     run_folder = request.getfixturevalue(which)
@@ -117,7 +132,8 @@ def test_onnx_export_matches_pytorch_under_onnxruntime(which, request, tmp_path,
     assert not list(tmp_path.glob(".*tmp*"))
 
     _, base, net = load_run(run_folder)
-    assert net.residual == (which == "cpu_residual_run")
+    assert net.residual == (which != "run_folder")
+    assert net.reduces == (which == "reduced_run")
     if net.residual:  # the skip connection carries x itself: a model that dropped it would be far off
         assert float(net.gate.detach()) == pytest.approx(0.8)
     img = read_image(sorted(photo_sets["test"].iterdir())[0])

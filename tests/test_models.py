@@ -116,3 +116,31 @@ def test_residual_ninjanet_starts_at_the_identity():
     assert count_parameters(net) == 264_064 + 1  # the gate
     net.gate.data.fill_(1.0)
     assert not torch.allclose(net(x), x, atol=1e-3)
+
+
+def test_a_smaller_ninjadesc_starts_at_the_pca_of_the_base():
+    """``out_dim < dim``: the residual's skip path is the training descriptors' top principal
+    directions, so at gate 0 NinjaDesc is the normalised PCA projection (the right singular vectors
+    of the centred data by numpy's SVD, up to each one's sign)."""
+    import numpy as np
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.nn.functional.normalize(torch.randn(2000, 128, generator=g) * torch.linspace(3, 0.1, 128) + 0.2, dim=1)
+    torch.manual_seed(0)
+    net = NinjaNet(residual=True, out_dim=32)
+    net.fit_skip(x)
+    xd = x.double().numpy()
+    comps = torch.from_numpy(np.linalg.svd(xd - xd.mean(0), full_matrices=False)[2][:32])
+    assert torch.allclose(net.skip.double().abs(), comps.abs(), atol=1e-4)
+    assert torch.allclose(net.skip @ net.skip.T, torch.eye(32), atol=1e-5)  # orthonormal rows
+    net.eval()
+    with torch.no_grad():
+        y = net(x[:50])
+    assert y.shape == (50, 32)
+    assert torch.allclose(y, torch.nn.functional.normalize(x[:50] @ net.skip.T, dim=1), atol=1e-6)
+    # the projection is stored with the weights, and a plain NinjaNet may shrink too
+    assert "skip" in net.state_dict()
+    assert NinjaNet(out_dim=64)(x[:4]).shape == (4, 64) and not NinjaNet(out_dim=64).reduces
+    with pytest.raises(NinjaError, match="out_dim"):
+        NinjaNet(out_dim=256)
+

@@ -218,7 +218,7 @@ def convert(run_dir, features, out, overwrite, weights, precision) -> None:
                          f"the run was trained on {base.key}; extract with the run's base first")
     enc = build_encoder(net, precision)
     s = convert_file(ff.path, out, enc, net.dim,
-                     {**ff.attrs, "ninjanet": _run_label(run_dir), "precision": enc.precision})
+                     {**ff.attrs, "ninjanet": _run_label(run_dir), "precision": enc.precision}, out_dim=net.out_dim)
     click.echo(f"converted {s['images']} images ({s['descriptors']} descriptors) to NinjaDesc: {out} — "
                f"{s['descriptors_per_s']:.3g} descriptors/s, peak memory {s['peak_rss_mib']:.0f} MiB")
 
@@ -242,7 +242,7 @@ def export(run_dir, fmt, opset, out, overwrite) -> None:
                                       "ninjadesc_version": __version__,
                                       "lam": str(cfg.joint_stage.lam)}, opset or ONNX_OPSET)
     click.echo(f"wrote {out}: ONNX opset {s['opset']}, input 'descriptors' (N, {s['dim']}) float32 unit "
-               f"{base_key} descriptors, output 'ninjadesc' (N, {s['dim']})")
+               f"{base_key} descriptors, output 'ninjadesc' (N, {s['out_dim']})")
 
 
 @cli.command(epilog=example('ninjadesc soften --run runs/sift_l10 --strength 0.5 --out runs/sift_l10_half'), short_help='A residual NinjaNet with a scaled gate, no retraining.')

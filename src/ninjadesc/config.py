@@ -56,11 +56,20 @@ class KeypointConf:
 class NinjaConf:
     """NinjaNet (docs/protocols.md): 264,064 parameters at these defaults."""
 
-    dim: int = 128
+    dim: int = 128  # the base descriptor's dimension, NinjaNet's input
+    # NinjaDesc's dimension, NinjaNet's output (0: ``dim``). Below ``dim`` the map cannot be inverted
+    # exactly, and matching happens in the smaller space; with ``residual`` the skip path is then the
+    # base descriptors' top principal directions (PCA of the training pairs) instead of the identity
+    out_dim: int = 0
     hidden: int = 256
     n_blocks: int = 1
     dropout: float = 0.1
     residual: bool = False  # start at the identity: y = normalise(x + g·NinjaNet(x)), gate g = 0 at init
+
+    @property
+    def output_dim(self) -> int:
+        """NinjaDesc's dimension: ``out_dim``, or ``dim`` where it is 0."""
+        return self.out_dim or self.dim
 
 
 @dataclass

@@ -142,7 +142,7 @@ def card_text(card: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------- building one
 def _attacker_info(cell: Path, spec: str) -> dict[str, Any]:
     m = read_json(cell / "metrics.json")
-    keep = ("arch", "widths", "steps", "seed", "ssim", "psnr", "mae", "n_images", "lr", "batch")
+    keep = ("arch", "widths", "in_channels", "steps", "seed", "ssim", "psnr", "mae", "n_images", "lr", "batch")
     return {"descriptor": spec, **{k: m.get(k) for k in keep if k in m}}
 
 

@@ -250,12 +250,12 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
 
     def maps(b: int) -> dict[str, torch.Tensor]:
         return {"image": torch.rand(b, 3, s, s), "px": torch.randint(0, s, (b, k, 2)),
-                "desc": torch.nn.functional.normalize(torch.randn(b, k, cfg.ninja.dim), dim=-1),
+                "desc": torch.nn.functional.normalize(torch.randn(b, k, cfg.ninja.output_dim), dim=-1),
                 "valid": torch.ones(b, k, dtype=torch.bool)}
 
     recon = recon_loss_from_config(cfg, dev)
     att_batch = maps(cfg.attack.batch)
-    attacker = build_inversion(cfg.attack.arch, cfg.ninja.dim, cfg.attack.widths).to(memory_format=torch.channels_last)
+    attacker = build_inversion(cfg.attack.arch, cfg.ninja.output_dim, cfg.attack.widths).to(memory_format=torch.channels_last)
     opt_att = torch.optim.Adam(attacker.parameters(), lr=cfg.attack.lr)
 
     def attacker_steps():
@@ -270,11 +270,11 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     # stage 3's networks and settings (stage_joint): Φ is stage 2's inversion network
     lam, lr = jc.lam, joint_lr(cfg)
     ninja = NinjaNet.from_conf(cfg.ninja)
-    phi = build_inversion(cfg.inversion.arch, cfg.ninja.dim, cfg.inversion.widths)
+    phi = build_inversion(cfg.inversion.arch, cfg.ninja.output_dim, cfg.inversion.widths)
     opt_t = torch.optim.Adam(ninja.parameters(), lr=lr)
     opt_phi = torch.optim.Adam(phi.parameters(), lr=jc.lr_phi if jc.lr_phi is not None else lr)
     mu = inverse_weight(cfg, lam)  # as stage 3 weighs Ψ; no Ψ without it
-    psi = InverseMLP(cfg.ninja.dim) if mu else None
+    psi = InverseMLP(cfg.ninja.output_dim, out_dim=cfg.ninja.dim) if mu else None
     opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
     theta_amp = theta_step_amp(cfg, amp)  # as stage 3 runs the Θ-step's pass through Φ
     terms = utility_terms(cfg)

@@ -66,7 +66,7 @@ def co_trained_adversary(run: Path, budget: InversionBudget) -> tuple[nn.Module,
     if not file.is_file():
         raise NinjaError(f"{run} has no co-trained adversary ({file.name}); --mode adaptive needs a finished run")
     arch, widths = run_cfg.inversion.arch, list(run_cfg.inversion.widths)
-    phi = build_inversion(arch, run_cfg.ninja.dim, widths, False)
+    phi = build_inversion(arch, run_cfg.ninja.output_dim, widths, False)
     load_weights(file, {"phi": phi})
     return phi, InversionBudget(arch, widths, budget.lr, budget.batch, budget.steps, budget.val_every, budget.schedule)
 
@@ -272,6 +272,7 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
             meta.update(recovered_cosine(te, Descriptor(f"raw:{descriptor.base.name}", "raw", base=descriptor.base)
                                          .samples(test_images, cfg, False, cache_dir, skip_bad, "test")))
         phi, hist = train_inversion(tr, va, cfg, budget, out / "attacker", d, seed, "attack", resume, prov, phi=phi0)
+        meta["in_channels"] = int(tr.desc.shape[-1])  # the attacker's input: what faces rebuilds it from
         meta.update(history=hist["history"], best_step=min((hist["best_epoch"] + 1) * budget.val_every, budget.steps),
                     encoder_weights=hist["encoder_weights"], amp=hist["amp"], provenance=prov,
                     learning_curve=learning_curve(hist["history"], budget))
@@ -324,7 +325,9 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
                 est = {"inverse-mlp": mlp(private)}
         meta["database_size"] = int(db_base.shape[0])
         meta["estimate_distance"] = {k: float((v - true_base).norm(dim=1).mean()) for k, v in est.items()}
-        meta["ninjadesc_distance"] = float((private - true_base).norm(dim=1).mean())
+        # how far NinjaDesc itself lies from the base (undefined for a NinjaDesc of another dimension)
+        meta["ninjadesc_distance"] = (float((private - true_base).norm(dim=1).mean())
+                                      if private.shape == true_base.shape else None)
         # chance level: a random database entry for every query
         pick = torch.randint(0, db_base.shape[0], (true_base.shape[0],), generator=make_generator(seed, "chance"))
         meta["random_database_distance"] = float((db_base[pick] - true_base).norm(dim=1).mean())

@@ -88,7 +88,7 @@ def load_attacker(cell: Path) -> torch.nn.Module:
         raise NinjaError(f"{cell} holds no trained attacker (attacker.safetensors)")
     info = cell / "attacker.json" if (cell / "attacker.json").is_file() else cell / "metrics.json"
     m = read_json(info)
-    phi = build_inversion(m["arch"], 128, m["widths"], False)
+    phi = build_inversion(m["arch"], m.get("in_channels", 128), m["widths"], False)  # cells before it: 128
     load_weights(file, {"phi": phi})  # float16 weights (a packaged attacker) are cast to the fp32 parameters
     return phi.eval()
 

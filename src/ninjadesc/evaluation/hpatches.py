@@ -253,7 +253,7 @@ def retrieval(seqs: list[HPSequence], descs: list[dict[str, torch.Tensor]], max_
     queries = [cands[i] for i in order[:n_queries]]
     dist_pool = [cands[i] for i in order[n_queries:]] + [cands[i] for i in order[:n_queries]]
     dist_pool = dist_pool[:max_distractors]
-    dist_desc = torch.stack([descs[si]["ref"][i] for si, i in dist_pool]) if dist_pool else torch.zeros(0, 128)
+    dist_desc = torch.stack([descs[si]["ref"][i] for si, i in dist_pool]) if dist_pool else torch.zeros(0, descs[0]["ref"].shape[-1])
     dist_seq = torch.tensor([si for si, _ in dist_pool])
     n_t = min(s.n_targets for s in seqs)
     largest = int(min(len(dist_pool) - (dist_seq == si).sum() for si in range(len(seqs)))) + n_t

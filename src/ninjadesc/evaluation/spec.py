@@ -103,7 +103,7 @@ class Descriptor:
         if self.kind == "subspace":
             s.desc = self._recovered(s, images, cfg, desc)
             return s
-        enc = self.encode(s.desc.view(-1, s.desc.shape[-1])).view_as(s.desc)
+        enc = self.encode(s.desc.view(-1, s.desc.shape[-1])).view(*s.desc.shape[:-1], -1)
         s.desc = enc * s.valid[..., None]
         return s
 

@@ -44,10 +44,11 @@ def _layout(ds: h5py.Dataset, n: int, rows: bool) -> bool:
 
 
 def convert_file(src: str | Path, out: str | Path, encoder: Callable[[torch.Tensor], torch.Tensor], dim: int,
-                 attrs: dict[str, Any], chunk_rows: int = CHUNK_ROWS) -> dict[str, Any]:
+                 attrs: dict[str, Any], chunk_rows: int = CHUNK_ROWS, out_dim: int | None = None) -> dict[str, Any]:
     """Encode every descriptor of feature file ``src`` with ``encoder`` (``(n, dim)`` float32 →
-    ``(n, dim)``) into a new file ``out`` with file attributes ``attrs``. Returns images,
-    descriptors, seconds, descriptors/s and the peak RSS (MiB)."""
+    ``(n, out_dim)``, ``out_dim`` defaulting to ``dim``) into a new file ``out`` with file
+    attributes ``attrs``. Returns images, descriptors, seconds, descriptors/s and the peak RSS (MiB)."""
+    out_dim = out_dim or dim
     ff = open_features(src)
     out = Path(out)
     if out.exists() and out.resolve() == ff.path.resolve():
@@ -75,7 +76,7 @@ def convert_file(src: str | Path, out: str | Path, encoder: Callable[[torch.Tens
                 for key in ("keypoints", "scores", "image_size"):
                     if key in g:
                         o.create_dataset(key, data=np.asarray(g[key]))
-                dst = o.create_dataset("descriptors", shape=(n, dim), dtype=np.float32)
+                dst = o.create_dataset("descriptors", shape=(n, out_dim), dtype=np.float32)
                 for i in range(0, n, chunk_rows):
                     j = min(i + chunk_rows, n)
                     x = np.asarray(ds[i:j] if is_rows else ds[:, i:j].T, dtype=np.float32)

@@ -8,6 +8,8 @@ two BatchNorms become five Linears with the same multiply count (262,144 per des
 
     x (N, 128) → 128→256 ReLU → 256→256 ReLU → 256→256 ReLU → 256→256 ReLU → 256→128 → (+ x) → L2
 
+(a NinjaNet with ``out_dim < dim`` adds its skip projection ``P·x`` instead of ``x``).
+
 ``FoldedNinjaNet`` runs that chain in fp32 or bf16 (weights and activations in bf16, bias added
 in the matrix product, the residual sum and the normalisation in fp32) over row chunks small
 enough that the activations stay in cache between layers.
@@ -77,9 +79,15 @@ def _affine_chain(net: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor] | st
     for part in (net.pre, net.core, net.out, net.norm):
         add(part)
     if getattr(net, "residual", False):
-        g = net.gate.detach().double()
-        ops.append((g * torch.eye(net.dim, dtype=torch.float64), torch.zeros(net.dim, dtype=torch.float64)))
+        g, d = net.gate.detach().double(), net.out_dim
+        ops.append((g * torch.eye(d, dtype=torch.float64), torch.zeros(d, dtype=torch.float64)))
     return ops
+
+
+def skip_projection(net: nn.Module) -> torch.Tensor | None:
+    """A residual NinjaNet's skip projection ``P (out_dim, dim)`` where it reduces the dimension,
+    else None (the identity, or no skip path)."""
+    return net.skip.detach().float().clone() if getattr(net, "reduces", False) else None
 
 
 Layer = tuple[torch.Tensor, torch.Tensor, bool]  # W (out, in), b (out,), ReLU after it
@@ -112,18 +120,20 @@ def fold(net: nn.Module) -> list[Layer]:
 
 
 class FoldedNinjaNet(nn.Module):
-    """``forward(x (N, dim) unit base descriptors) -> (N, dim) unit NinjaDesc`` (fp32 out, no
+    """``forward(x (N, dim) unit base descriptors) -> (N, out_dim) unit NinjaDesc`` (fp32 out, no
     autograd), equal to ``NinjaNet.eval()`` to float rounding in fp32; ``precision="bf16"`` runs
-    the matrix products in bf16. Build with :meth:`from_ninjanet`."""
+    the matrix products in bf16. Build with :meth:`from_ninjanet`. ``skip``: the residual's
+    projection ``(out_dim, dim)``, applied in fp32 (None: the identity)."""
 
     def __init__(self, layers: list[Layer], residual: bool,
-                 precision: str = "fp32", chunk_rows: int | None = None):
+                 precision: str = "fp32", chunk_rows: int | None = None, skip: torch.Tensor | None = None):
         super().__init__()
         if precision not in PRECISIONS:
             raise NinjaError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
         self.precision, self.residual = precision, residual
         self.chunk_rows = chunk_rows or CHUNK_ROWS[precision]
-        self.dim = layers[0][0].shape[1]
+        self.dim, self.out_dim = layers[0][0].shape[1], layers[-1][0].shape[0]
+        self.skip = nn.Parameter(skip.float(), requires_grad=False) if skip is not None else None
         dt = DTYPES[precision]
         self.weights = nn.ParameterList([nn.Parameter(w.contiguous().to(dt), requires_grad=False)  # (out, in)
                                          for w, _, _ in layers])
@@ -132,7 +142,8 @@ class FoldedNinjaNet(nn.Module):
 
     @classmethod
     def from_ninjanet(cls, net: nn.Module, precision: str = "fp32", chunk_rows: int | None = None) -> FoldedNinjaNet:
-        return cls(fold(net), bool(getattr(net, "residual", False)), precision, chunk_rows).eval()
+        return cls(fold(net), bool(getattr(net, "residual", False)), precision, chunk_rows,
+                   skip_projection(net)).eval()
 
     @property
     def path(self) -> str:
@@ -161,7 +172,7 @@ class FoldedNinjaNet(nn.Module):
                     h = torch.relu_(h)  # in place: one pass less over the activations
         y = h.float()
         if self.residual:
-            y = y + x.float()
+            y = y + (x.float() @ self.skip.T if self.skip is not None else x.float())
         return F.normalize(y, dim=-1, eps=1e-12)
 
     @torch.no_grad()
@@ -169,10 +180,10 @@ class FoldedNinjaNet(nn.Module):
         if x.ndim != 2 or x.shape[-1] != self.dim:
             raise NinjaError(f"NinjaNet expects (N, {self.dim}) descriptors, got {tuple(x.shape)}")
         if x.shape[0] == 0:
-            return x.new_zeros(0, self.dim, dtype=torch.float32)
+            return x.new_zeros(0, self.out_dim, dtype=torch.float32)
         if x.shape[0] <= self.chunk_rows:
             return self.block(x)
-        out = torch.empty(x.shape[0], self.dim, dtype=torch.float32, device=x.device)
+        out = torch.empty(x.shape[0], self.out_dim, dtype=torch.float32, device=x.device)
         for i in range(0, x.shape[0], self.chunk_rows):
             out[i:i + self.chunk_rows] = self.block(x[i:i + self.chunk_rows])
         return out
@@ -202,7 +213,7 @@ def _fused_builds(dtype: torch.dtype) -> bool:
 def onnx_model(folded: FoldedNinjaNet, opset: int = ONNX_OPSET, metadata: dict[str, str] | None = None):
     """The folded fp32 network as an ONNX model, written node by node (Gemm with the bias, Relu, the
     residual Add, then y / max(‖y‖, 1e-12) as ``F.normalize``): input ``descriptors`` ``(n, dim)``
-    float32, output ``ninjadesc`` ``(n, dim)`` float32, ``n`` dynamic; ``metadata`` in the
+    float32, output ``ninjadesc`` ``(n, out_dim)`` float32, ``n`` dynamic; ``metadata`` in the
     model's metadata properties."""
     import numpy as np
     from onnx import TensorProto, helper, numpy_helper
@@ -218,14 +229,20 @@ def onnx_model(folded: FoldedNinjaNet, opset: int = ONNX_OPSET, metadata: dict[s
             nodes.append(helper.make_node("Relu", [h], [f"r{i}"]))
             h = f"r{i}"
     if folded.residual:
-        nodes.append(helper.make_node("Add", [h, "descriptors"], ["y"]))
+        skip = "descriptors"
+        if folded.skip is not None:  # the skip projection P·x, as a Gemm without bias
+            inits.append(numpy_helper.from_array(folded.skip.detach().float().numpy(), "P"))
+            nodes.append(helper.make_node("Gemm", ["descriptors", "P"], ["px"], transB=1))
+            skip = "px"
+        nodes.append(helper.make_node("Add", [h, skip], ["y"]))
         h = "y"
     inits += [numpy_helper.from_array(np.array([1], np.int64), "axis"),
               numpy_helper.from_array(np.array(1e-12, np.float32), "eps")]
     nodes += [helper.make_node("ReduceL2", [h, "axis"], ["norm"], keepdims=1),
               helper.make_node("Max", ["norm", "eps"], ["denom"]),
               helper.make_node("Div", [h, "denom"], ["ninjadesc"])]
-    io = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["n", folded.dim]) for n in ("descriptors", "ninjadesc")]
+    io = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["n", d])
+          for n, d in (("descriptors", folded.dim), ("ninjadesc", folded.out_dim))]
     model = helper.make_model(helper.make_graph(nodes, "ninjanet", io[:1], io[1:], inits),
                               opset_imports=[helper.make_opsetid("", opset)], producer_name="ninjadesc")
     for k, v in {"producer": "ninjadesc", **(metadata or {})}.items():
@@ -245,7 +262,7 @@ def onnxruntime_available() -> bool:
 
 class OrtNinjaNet:
     """ONNX Runtime (CPU) on :func:`onnx_model` of a folded fp32 NinjaNet, built in memory:
-    ``encoder(x (N, dim) unit base descriptors) -> (N, dim)`` float32 CPU tensor, equal to
+    ``encoder(x (N, dim) unit base descriptors) -> (N, out_dim)`` float32 CPU tensor, equal to
     ``FoldedNinjaNet`` fp32 to float rounding. ``threads``: ONNX Runtime's own pool (default:
     torch's thread count)."""
 
@@ -259,7 +276,7 @@ class OrtNinjaNet:
         so = ort.SessionOptions()
         so.intra_op_num_threads = threads or torch.get_num_threads()
         so.inter_op_num_threads = 1
-        self.dim, self._shapes = folded.dim, folded.shapes()
+        self.dim, self.out_dim, self._shapes = folded.dim, folded.out_dim, folded.shapes()
         self.session = ort.InferenceSession(onnx_model(folded).SerializeToString(), so,
                                             providers=["CPUExecutionProvider"])
 
@@ -270,7 +287,7 @@ class OrtNinjaNet:
         if x.ndim != 2 or x.shape[-1] != self.dim:
             raise NinjaError(f"NinjaNet expects (N, {self.dim}) descriptors, got {tuple(x.shape)}")
         if x.shape[0] == 0:
-            return torch.zeros(0, self.dim)
+            return torch.zeros(0, self.out_dim)
         xn = x.detach().to("cpu", torch.float32).contiguous().numpy()
         return torch.from_numpy(self.session.run(None, {"descriptors": xn})[0])
 
@@ -391,7 +408,7 @@ def build_encoder(net: nn.Module, precision: str = DEFAULT_PRECISION, device: to
 def export_onnx(net: nn.Module, out: str | Path, metadata: dict[str, str] | None = None,
                 opset: int = ONNX_OPSET) -> dict[str, Any]:
     """Write the folded fp32 NinjaNet as an ONNX model (:func:`onnx_model`) with a dynamic batch
-    axis: input ``descriptors`` ``(N, dim)`` float32, output ``ninjadesc`` ``(N, dim)`` float32.
+    axis: input ``descriptors`` ``(N, dim)`` float32, output ``ninjadesc`` ``(N, out_dim)`` float32.
     ``metadata`` goes into the model's metadata properties. Written atomically. Returns a summary."""
     try:
         import onnx
@@ -405,4 +422,4 @@ def export_onnx(net: nn.Module, out: str | Path, metadata: dict[str, str] | None
     utils.atomic_write_bytes(out, model.SerializeToString())
     opsets = {o.domain or "ai.onnx": o.version for o in model.opset_import}
     return {"path": str(out), "opset": opsets.get("ai.onnx", opset), "opsets": opsets, "dim": folded.dim,
-            "layers": folded.shapes(), "metadata": {"producer": "ninjadesc", **(metadata or {})}}
+            "out_dim": folded.out_dim, "layers": folded.shapes(), "metadata": {"producer": "ninjadesc", **(metadata or {})}}

@@ -4,7 +4,8 @@ It is the ``inverse-mlp`` attack (a regressor trained on an attacker's own photo
 raw-descriptor attacker inverts) and, with ``joint_stage.inverse_ratio > 0``, the second adversary
 of stage 3, whose error Θ maximises.
 
-Shapes: descriptors ``(N, dim)`` in, L2-normalised ``(N, dim)`` out.
+Shapes: NinjaDescs ``(N, dim)`` in, L2-normalised base descriptors ``(N, out_dim)`` out (``out_dim``
+defaults to ``dim``; a NinjaNet with a smaller output maps 128 → 64, say, and Ψ 64 → 128).
 """
 
 from __future__ import annotations
@@ -22,10 +23,10 @@ INVERSE_BATCH = 1024
 class InverseMLP(nn.Module):
     """NinjaDesc → base descriptor regressor, L2-normalised output."""
 
-    def __init__(self, dim: int = 128, hidden: int = 512):
+    def __init__(self, dim: int = 128, hidden: int = 512, out_dim: int | None = None):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, dim))
+                                 nn.Linear(hidden, out_dim or dim))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.net(x), dim=-1)
@@ -69,4 +70,4 @@ def inverse_step(mlp: nn.Module, opt: torch.optim.Optimizer, enc: torch.Tensor, 
 def train_inverse_mlp(ninja: torch.Tensor, base: torch.Tensor, steps: int, seed: int) -> InverseMLP:
     """A fresh Ψ (seeded) trained on ``ninja`` → ``base``: the ``inverse-mlp`` attack's regressor."""
     torch.manual_seed(seed)
-    return fit_inverse(InverseMLP(ninja.shape[1]), ninja, base, steps, seed)
+    return fit_inverse(InverseMLP(ninja.shape[1], out_dim=base.shape[1]), ninja, base, steps, seed)

@@ -191,7 +191,7 @@ def encoded_samples(ninja: NinjaNet, base_samples: SampleSet) -> SampleSet:
     """A copy of ``base_samples`` whose descriptors are Θ's (eval mode) NinjaDescs."""
     s = base_samples.subset(torch.arange(len(base_samples)))
     enc = ninja.encode(s.desc[s.valid])
-    s.desc = torch.zeros_like(s.desc)
+    s.desc = s.desc.new_zeros(*s.desc.shape[:-1], enc.shape[-1])
     s.desc[s.valid] = enc
     return s
 
@@ -343,7 +343,7 @@ def probe_inverse(ninja: NinjaNet, train, enc_val: torch.Tensor, base_val: torch
     # validation runs under no_grad; the probe's own fit needs gradients
     with torch.random.fork_rng(devices=[]), torch.enable_grad():
         torch.manual_seed(cfg.runtime.seed)  # as train_inverse_mlp seeds the attack's regressor
-        fresh = fit_inverse(InverseMLP(enc.shape[1]).to(dev), enc, x, cfg.attack.inverse_mlp_steps, cfg.runtime.seed)
+        fresh = fit_inverse(InverseMLP(enc.shape[1], out_dim=x.shape[1]).to(dev), enc, x, cfg.attack.inverse_mlp_steps, cfg.runtime.seed)
     with torch.no_grad():
         return float(inverse_error(fresh(enc_val), base_val))
 
@@ -381,7 +381,7 @@ def reset_adversary(phi: nn.Module, opt: torch.optim.Optimizer, cfg: Config, see
     keeps meeting a freshly trained adversary instead of adapting to one."""
     with torch.random.fork_rng(devices=[]):  # the dropout RNG stream stays as it was
         torch.manual_seed(stable_int(seed, "phi_reset", step) % (2**63))
-        fresh = build_inversion(cfg.inversion.arch, cfg.ninja.dim, cfg.inversion.widths, cfg.inversion.pretrained,
+        fresh = build_inversion(cfg.inversion.arch, cfg.ninja.output_dim, cfg.inversion.widths, cfg.inversion.pretrained,
                                 cfg.inversion.weights)
     unwrap(phi).load_state_dict(fresh.state_dict())
     opt.state.clear()
@@ -455,7 +455,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     if mu:
         with torch.random.fork_rng(devices=[]):  # Ψ's initialisation leaves the other streams alone
             torch.manual_seed(stable_int(seed, "psi") % (2**63))
-            psi = InverseMLP(cfg.ninja.dim).to(dev)
+            psi = InverseMLP(cfg.ninja.output_dim, out_dim=cfg.ninja.dim).to(dev)
         opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR)
         models["psi"], optimizers["psi"] = psi, opt_psi
     psi_fwd = wrap_ddp(psi, d) if psi is not None else None

@@ -78,12 +78,17 @@ def _metadata(data: TrainData) -> dict[str, Any]:
             "protocol": PROTOCOL_VERSION, **data.fingerprints}
 
 
+SKIP_FIT_ROWS = 50_000  # about this many anchors (evenly strided, every photo) fit the skip projection's PCA
+
+
 def train_stages_12(data: TrainData, folder: Path, d: DistInfo, resume: bool = False) -> tuple[NinjaNet, nn.Module, dict]:
     """Stages 1 and 2 into ``folder``; returns (Θ, Φ, their results)."""
     cfg = data.cfg
     folder = Path(folder)
     torch.manual_seed(cfg.runtime.seed)
     ninja = NinjaNet.from_conf(cfg.ninja)
+    a = data.pairs.a
+    ninja.fit_skip(a[::max(1, a.shape[0] // SKIP_FIT_ROWS)])  # a smaller NinjaDesc's PCA start (a resume reloads it)
     t0 = time.perf_counter()
     r1 = stage_utility(ninja, data.pairs, data.val_pairs, cfg, folder / "stage1_utility", d, resume, _metadata(data))
     r1["seconds"] = time.perf_counter() - t0
@@ -128,7 +133,7 @@ def load_stages_12(data: TrainData, folder: Path) -> tuple[NinjaNet, nn.Module]:
             raise NinjaError(f"{folder} trained stages 1–2 with other settings ({why}); train stages 1–2 for "
                              f"these settings or start stage 3 from a matching folder")
     ninja = NinjaNet.from_conf(cfg.ninja)
-    phi = build_inversion(cfg.inversion.arch, cfg.ninja.dim, cfg.inversion.widths, cfg.inversion.pretrained,
+    phi = build_inversion(cfg.inversion.arch, cfg.ninja.output_dim, cfg.inversion.widths, cfg.inversion.pretrained,
                           cfg.inversion.weights)
     for f, mods in zip(files, ({"ninjanet": ninja}, {"phi": phi})):
         meta = load_weights(f, mods)
