@@ -244,6 +244,21 @@ def test_attacks_refuse_test_photos_the_run_trained_on(mode, ninja_run, splits, 
     assert json.loads((ninja_run / "photos.json").read_text())["train"] == splits["train"].by_content()
 
 
+def test_a_screen_may_test_on_the_runs_val_photos_only_when_asked(ninja_run, splits, tiny_cfg, tmp_path):
+    """The run's val photos (which chose its stage-1/2 checkpoints) as the test set: refused by
+    default, with the way out named; let through and recorded with ``allow_val_photos``."""
+    args = (tiny_cfg, resolve(str(ninja_run)), splits["train"], splits["test"], splits["val"])
+    with pytest.raises(NinjaError, match="were among the val photos.*--allow-val-photos"):
+        run_attack(*args, tmp_path / "refused", DistInfo(), mode="nn")
+    m = run_attack(*args, tmp_path / "screen", DistInfo(), mode="nn", allow_val_photos=True)
+    assert m["test_photos_in_run_val"] == len(splits["val"])
+    assert json.loads((tmp_path / "screen" / "metrics.json").read_text())["test_photos_in_run_val"] == len(splits["val"])
+    seen = ImageSet(splits["train"].names[:2], splits["train"].paths[:2])
+    with pytest.raises(NinjaError, match="were among the train photos"):  # never the train photos
+        run_attack(tiny_cfg, resolve(str(ninja_run)), splits["test"], splits["val"], seen, tmp_path / "t", DistInfo(),
+                   mode="nn", allow_val_photos=True)
+
+
 def test_oracle_pick_is_the_closest_candidate_brute_force():
     from ninjadesc.evaluation.attack import oracle_pick
 

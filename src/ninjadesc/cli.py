@@ -423,10 +423,13 @@ def _resolve_spec(spec: str, weights, precision: str | None = None):
 @click.option("--out", required=True, type=click.Path(file_okay=False),
               help="folder for metrics.json, reconstructions.png and the attacker's weights")
 @click.option("--resume", is_flag=True, help="continue the attacker's training from --out's last checkpoint")
+@click.option("--allow-val-photos", is_flag=True,
+              help="a screen on validation data: let the test photos include the run's val photos (they only "
+                   "selected its stage-1/2 checkpoints; recorded in metrics.json); its train photos stay refused")
 @PRECISION_OPTION
 @config_options(set_example="attack.steps=4000")
 def attack(images_all, split, skip_bad_images, train_images, val_images, test_images, spec, weights, arch, mode, steps,
-           raw_attack, floor_dirs, out, resume, precision, cache, cfg: Config) -> None:
+           raw_attack, floor_dirs, out, resume, allow_val_photos, precision, cache, cfg: Config) -> None:
     """Train a fresh inversion attacker on a descriptor and score it on held-out images."""
     from ninjadesc.evaluation.attack import load_attack, run_attack
     from ninjadesc.evaluation.spec import resolve
@@ -437,7 +440,8 @@ def attack(images_all, split, skip_bad_images, train_images, val_images, test_im
     desc = resolve(spec, weights, "cpu", precision)
     floor = max((load_attack(Path(f))["ssim"] for f in floor_dirs), default=None)
     m = run_attack(cfg, desc, sets["train"], sets["val"], sets["test"], Path(out), d, mode, arch, steps,
-                   cfg.runtime.seed, resume, cache, skip_bad_images, Path(raw_attack) if raw_attack else None, floor)
+                   cfg.runtime.seed, resume, cache, skip_bad_images, Path(raw_attack) if raw_attack else None, floor,
+                   allow_val_photos)
     click.echo(f"{spec} ({mode}): SSIM {m['ssim']:.3f}  PSNR {m['psnr']:.2f}  MAE {m['mae']:.4f} on {m['n_images']} "
                f"test images" + (f"; floor SSIM {floor:.3f}" if floor is not None else ""))
 

@@ -83,22 +83,31 @@ def check_disjoint(train: ImageSet, val: ImageSet, test: ImageSet) -> None:
                              f"attack splits must be disjoint")
 
 
-def check_run_photos(run: Path, test: ImageSet) -> None:
+def check_run_photos(run: Path, test: ImageSet, allow_val: bool = False) -> int:
     """A NinjaNet (and its co-trained Φ) must never have trained on the photos it is tested on:
-    Θ conceals best on what it saw, and an adaptive attacker would start from a Φ that saw them."""
+    Θ conceals best on what it saw, and an adaptive attacker would start from a Φ that saw them.
+    ``allow_val`` lets through the run's validation photos — which only selected its stage-1 and
+    stage-2 checkpoints — for a screen on validation data; returns how many test photos those are."""
     file = Path(run) / RUN_PHOTOS
     if not file.is_file():
         log.warning("%s has no %s (trained by an older version): cannot check that its training photos are "
                     "not among the test photos", run, RUN_PHOTOS)
-        return
+        return 0
     seen = read_json(file)
     test_fp = test.by_content()
+    n_val = 0
     for split in ("train", "val"):
         shared = set(seen.get(split, {})) & set(test_fp)
-        if shared:
+        if shared and split == "val" and allow_val:
+            log.warning("%d test photo(s) selected %s's stage-1 and stage-2 checkpoints (its val photos): a "
+                        "screen on validation data, not a test figure", len(shared), run)
+            n_val = len(shared)
+        elif shared:
             ex = test_fp[next(iter(shared))]
+            hint = (" (or, for a screen on validation data, --allow-val-photos)" if split == "val" else "")
             raise NinjaError(f"{len(shared)} test photo(s) were among the {split} photos of {run} (e.g. {ex!r}): "
-                             f"attack it on photos its training never saw")
+                             f"attack it on photos its training never saw{hint}")
+    return n_val
 
 
 def provenance(descriptor: Descriptor, cfg: Config, train: ImageSet, val: ImageSet,
@@ -214,9 +223,10 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
                test_images: ImageSet, out: Path, d: DistInfo, mode: str = "direct", arch: str | None = None,
                steps: int | None = None, seed: int | None = None, resume: bool = False,
                cache_dir: str | Path | None = None, skip_bad: bool = False, raw_attack: Path | None = None,
-               floor_ssim: float | None = None) -> dict[str, Any]:
+               floor_ssim: float | None = None, allow_val_photos: bool = False) -> dict[str, Any]:
     """``ninjadesc attack``: train a fresh attacker and score it. Writes ``out/metrics.json`` and
-    ``out/reconstructions.png``; returns the metrics."""
+    ``out/reconstructions.png``; returns the metrics. ``allow_val_photos``: see
+    :func:`check_run_photos`; the count is recorded as ``test_photos_in_run_val``."""
     if mode not in MODES:
         raise NinjaError(f"unknown attack mode {mode!r}; choose one of {', '.join(MODES)}")
     seed = cfg.runtime.seed if seed is None else seed
@@ -225,13 +235,12 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
     if d.is_main:
         cfg.save(out / "config.yaml")
     check_disjoint(train_images, val_images, test_images)
-    if descriptor.kind == "run":
-        check_run_photos(descriptor.run, test_images)
+    in_run_val = check_run_photos(descriptor.run, test_images, allow_val_photos) if descriptor.kind == "run" else 0
     t0 = time.perf_counter()
     budget = InversionBudget.attack(cfg, arch, steps)
     flips = cfg.images.flip
     dev = d.device
-    meta: dict[str, Any] = {}
+    meta: dict[str, Any] = {"test_photos_in_run_val": in_run_val} if in_run_val else {}
 
     if mode == "direct" and descriptor.kind == "mean-image":
         from ninjadesc.features.samples import prepare_targets
