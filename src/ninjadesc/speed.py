@@ -237,11 +237,11 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     then ``joint_stage.phi_steps`` Φ-steps and the Ψ-step — the stage's own step functions with the
     arguments :func:`~ninjadesc.training.stages.stage_joint` gives them."""
     from ninjadesc.inverter import recon_loss_from_config
-    from ninjadesc.models.inverse import INVERSE_LR, InverseMLP
+    from ninjadesc.models.inverse import INVERSE_LR
     from ninjadesc.models.inversion import build_inversion, invert
     from ninjadesc.models.ninjanet import NinjaNet
-    from ninjadesc.training.stages import (MultiForward, inverse_weight, joint_lr, phi_step, psi_step, theta_step,
-                                           theta_step_amp, utility_terms)
+    from ninjadesc.training.stages import (MultiForward, inverse_weight, joint_inverse, joint_lr, phi_step, psi_step,
+                                           theta_step, theta_step_amp, utility_terms)
 
     dev = torch.device("cpu")
     amp = amp_dtype(cfg.runtime.amp, dev)
@@ -274,7 +274,7 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     opt_t = torch.optim.Adam(ninja.parameters(), lr=lr)
     opt_phi = torch.optim.Adam(phi.parameters(), lr=jc.lr_phi if jc.lr_phi is not None else lr)
     mu = inverse_weight(cfg, lam)  # as stage 3 weighs Ψ; no Ψ without it
-    psi = InverseMLP(cfg.ninja.output_dim, out_dim=cfg.ninja.dim) if mu else None
+    psi = joint_inverse(cfg) if mu else None
     opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
     theta_amp = theta_step_amp(cfg, amp)  # as stage 3 runs the Θ-step's pass through Φ
     terms = utility_terms(cfg)

@@ -67,7 +67,8 @@ def inverse_step(mlp: nn.Module, opt: torch.optim.Optimizer, enc: torch.Tensor, 
     return loss.detach()
 
 
-def train_inverse_mlp(ninja: torch.Tensor, base: torch.Tensor, steps: int, seed: int) -> InverseMLP:
-    """A fresh Ψ (seeded) trained on ``ninja`` → ``base``: the ``inverse-mlp`` attack's regressor."""
+def train_inverse_mlp(ninja: torch.Tensor, base: torch.Tensor, steps: int, seed: int,
+                      device: torch.device | str = "cpu") -> InverseMLP:
+    """A fresh Ψ (seeded) trained on ``ninja`` → ``base`` on ``device``: the ``inverse-mlp`` attack's regressor."""
     torch.manual_seed(seed)
-    return fit_inverse(InverseMLP(ninja.shape[1], out_dim=base.shape[1]), ninja, base, steps, seed)
+    return fit_inverse(InverseMLP(ninja.shape[1], out_dim=base.shape[1]).to(device), ninja, base, steps, seed)

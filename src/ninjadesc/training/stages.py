@@ -44,7 +44,8 @@ from ninjadesc.features.samples import SampleSet
 from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
 from ninjadesc.losses import ReconstructionLoss, UtilityTerms, utility_loss
-from ninjadesc.models.inverse import INVERSE_LR, InverseMLP, draw_batch, fit_inverse, inverse_error, inverse_step
+from ninjadesc.models.inverse import (INVERSE_LR, InverseMLP, draw_batch, fit_inverse, inverse_error, inverse_step,
+                                     train_inverse_mlp)
 from ninjadesc.models.inversion import apply_inversion, build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, pair_sources
@@ -342,8 +343,7 @@ def probe_inverse(ninja: NinjaNet, train, enc_val: torch.Tensor, base_val: torch
         enc = ninja.encode(x.to(dev))
     # validation runs under no_grad; the probe's own fit needs gradients
     with torch.random.fork_rng(devices=[]), torch.enable_grad():
-        torch.manual_seed(cfg.runtime.seed)  # as train_inverse_mlp seeds the attack's regressor
-        fresh = fit_inverse(InverseMLP(enc.shape[1], out_dim=x.shape[1]).to(dev), enc, x, cfg.attack.inverse_mlp_steps, cfg.runtime.seed)
+        fresh = train_inverse_mlp(enc, x, cfg.attack.inverse_mlp_steps, cfg.runtime.seed, dev)  # the attack's own fit
     with torch.no_grad():
         return float(inverse_error(fresh(enc_val), base_val))
 
@@ -376,13 +376,23 @@ def _groups(it, k: int):
             group = []
 
 
+def joint_inversion(cfg: Config) -> nn.Module:
+    """A fresh Φ of stages 2–3: the config's inversion network on NinjaDesc's ``ninja.output_dim`` channels."""
+    return build_inversion(cfg.inversion.arch, cfg.ninja.output_dim, cfg.inversion.widths, cfg.inversion.pretrained,
+                           cfg.inversion.weights)
+
+
+def joint_inverse(cfg: Config) -> InverseMLP:
+    """A fresh Ψ of stage 3: NinjaDesc (``ninja.output_dim``) → base descriptor (``ninja.dim``)."""
+    return InverseMLP(cfg.ninja.output_dim, out_dim=cfg.ninja.dim)
+
+
 def reset_adversary(phi: nn.Module, opt: torch.optim.Optimizer, cfg: Config, seed: int, step: int) -> None:
     """Re-initialise Φ from scratch (seeded by the step) and forget its optimiser state, so that Θ
     keeps meeting a freshly trained adversary instead of adapting to one."""
     with torch.random.fork_rng(devices=[]):  # the dropout RNG stream stays as it was
         torch.manual_seed(stable_int(seed, "phi_reset", step) % (2**63))
-        fresh = build_inversion(cfg.inversion.arch, cfg.ninja.output_dim, cfg.inversion.widths, cfg.inversion.pretrained,
-                                cfg.inversion.weights)
+        fresh = joint_inversion(cfg)
     unwrap(phi).load_state_dict(fresh.state_dict())
     opt.state.clear()
 
@@ -455,7 +465,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     if mu:
         with torch.random.fork_rng(devices=[]):  # Ψ's initialisation leaves the other streams alone
             torch.manual_seed(stable_int(seed, "psi") % (2**63))
-            psi = InverseMLP(cfg.ninja.output_dim, out_dim=cfg.ninja.dim).to(dev)
+            psi = joint_inverse(cfg).to(dev)
         opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR)
         models["psi"], optimizers["psi"] = psi, opt_psi
     psi_fwd = wrap_ddp(psi, d) if psi is not None else None

@@ -34,10 +34,9 @@ from ninjadesc.inverter import recon_loss_from_config
 from ninjadesc.features.descriptors import BaseDescriptor, build_base
 from ninjadesc.features.samples import SampleSet, prepare_samples
 from ninjadesc.losses import ReconstructionLoss
-from ninjadesc.models.inversion import build_inversion
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, utility_pairs
-from ninjadesc.training.stages import stage_inversion, stage_joint, stage_utility, utility_terms
+from ninjadesc.training.stages import joint_inversion, stage_inversion, stage_joint, stage_utility, utility_terms
 from ninjadesc.utils import NinjaError, environment, read_json, seed_everything, write_json
 
 log = logging.getLogger("ninjadesc")
@@ -133,8 +132,7 @@ def load_stages_12(data: TrainData, folder: Path) -> tuple[NinjaNet, nn.Module]:
             raise NinjaError(f"{folder} trained stages 1–2 with other settings ({why}); train stages 1–2 for "
                              f"these settings or start stage 3 from a matching folder")
     ninja = NinjaNet.from_conf(cfg.ninja)
-    phi = build_inversion(cfg.inversion.arch, cfg.ninja.output_dim, cfg.inversion.widths, cfg.inversion.pretrained,
-                          cfg.inversion.weights)
+    phi = joint_inversion(cfg)
     for f, mods in zip(files, ({"ninjanet": ninja}, {"phi": phi})):
         meta = load_weights(f, mods)
         for key, want in _metadata(data).items():
