@@ -178,7 +178,8 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
     assert f"| **{wc1['gap_closed']:.0f} %**{' ' + wc1_ci if wc1_ci else ''} ({wc1['attack']})" in page
     assert f"**{100 + lam1['mma@3_change_pct']:.1f} %**" in page
     assert CliRunner().invoke(cli, ["tables", "--check", str(md)]).exit_code == 0
-    assert set(res["faces"]) == {"original", "raw:sift", "sift lam_1", "kponly:sift", "mean-image"}
+    assert set(res["faces"]) == {"original", "raw:sift", "sift lam_1", "kponly:sift", "mean-image",
+                                 "sift lam_1 (inverse-mlp)"}
     assert res["faces"]["original"] == {"face_detect_rate": 1.0, "ssim": 1.0, "n_images": 2}
     # each row's figures are those of its own attacker (or the mean training photo) on the face photos
     import torch
@@ -209,6 +210,20 @@ def test_bench_attack_matrix_worst_case_and_faces(photo_sets, sequences, tmp_pat
         assert got["n_images"] == 2 and got["n_with_face"] == det["n_with_face"] == 2, key
         assert got["face_detect_rate"] == pytest.approx(sum(det["found"]) / 2), key
         assert got["ssim"] == pytest.approx(float(np.mean(batch_metrics(pred, s.images)["ssim"])), abs=1e-6), key
+    # the learned inverse on faces: the row's NinjaDescs, mapped back by its cell's regressor, inverted
+    # by raw's attacker — by hand
+    from ninjadesc.evaluation.faces import load_inverse
+
+    s = resolve("raw:sift", None).samples(photos, cfg, False)
+    enc = resolve(str(out / "sift" / "lam_1"), None).encode(s.desc[s.valid])
+    with torch.no_grad():
+        s.desc[s.valid] = load_inverse(out / "sift" / "lam_1" / "attack_inverse-mlp")(enc)
+    pred = predict(load_attacker(out / "sift" / "raw" / "attack"), s, cfg.attack.batch, cpu,
+                   amp_dtype(cfg.runtime.amp, cpu))
+    det = detection_rate(detector, s.images, pred)
+    got = res["faces"]["sift lam_1 (inverse-mlp)"]
+    assert got["n_with_face"] == det["n_with_face"] and got["face_detect_rate"] == pytest.approx(sum(det["found"]) / 2)
+    assert got["ssim"] == pytest.approx(float(np.mean(batch_metrics(pred, s.images)["ssim"])), abs=1e-6)
     assert (out / "faces.png").stat().st_size > 1000
     md = (out / "report.md").read_text()
     assert "## Worst case over the attacks" in md and "## Faces" in md
@@ -612,6 +627,18 @@ def test_bench_a_trained_model_without_training(photo_sets, sequences, tmp_path)
 
     r = CliRunner().invoke(cli, args)
     assert r.exit_code == 0 and "nothing recomputed" in r.output
+    # the learned inverse's budget is read by its cell alone: the others stay
+    inv = json.loads((row_dir / "attack_inverse-mlp" / "metrics.json").read_text())["inverse_mlp"]
+    assert inv["steps_run"] <= 60 and inv["steps"][0] == 20  # the tiny preset's rounds and cap
+    reg = row["attacks"]["inverse-mlp"]["regressor"]  # and the results say how long it trained
+    assert reg == {"steps_run": inv["steps_run"], "converged": inv["converged"]}
+    assert f"regressor trained {'until' if reg['converged'] else 'to its step cap'}" in results_table(res)
+    done = {p: p.stat().st_mtime_ns for p in out.rglob("metrics.json")}
+    r = CliRunner().invoke(cli, [*args, "--set", "attack.inverse_mlp_max_steps=20"])
+    assert r.exit_code == 0, r.output
+    redone = {p for p, t in done.items() if p.stat().st_mtime_ns != t}
+    assert redone == {row_dir / "attack_inverse-mlp" / "metrics.json"}, redone
+    assert json.loads((row_dir / "attack_inverse-mlp" / "metrics.json").read_text())["inverse_mlp"]["steps_run"] == 20
     r = CliRunner().invoke(cli, ["package", "--bench", str(out), "--out", str(tmp_path / "pkg")])
     assert r.exit_code != 0 and "which it did not train" in r.output, r.output
     # the row's folder measured another NinjaNet: its cells are retired, then redone for this one

@@ -91,3 +91,24 @@ def test_config_with_the_old_absolute_inverse_weight_loads_as_a_ratio(tmp_path):
         Config.load(tmp_path / "bad.yaml")
     with pytest.raises(ValueError, match="unknown config key"):  # the old name is not a settable key
         get_preset("cpu").with_overrides(["joint_stage.inverse_weight=3"])
+
+
+def test_a_config_from_before_the_inverse_attack_converged_keeps_its_fixed_budget(tmp_path):
+    """A config written when the learned inverse trained a fixed ``attack.inverse_mlp_steps`` loads
+    with ``inverse_mlp_max_steps = 0`` (one round: what it ran), so that a cell it describes is stale
+    against today's presets; ``config_difference`` can leave such a setting out."""
+    import yaml
+
+    from ninjadesc.config import config_difference
+
+    d = get_preset("cpu").to_dict()
+    del d["attack"]["inverse_mlp_max_steps"]
+    (tmp_path / "old.yaml").write_text(yaml.safe_dump(d))
+    old = Config.load(tmp_path / "old.yaml")
+    assert old.attack.inverse_mlp_max_steps == 0 and old.attack.inverse_mlp_steps == 2000
+    now = get_preset("cpu")
+    assert now.attack.inverse_mlp_max_steps > now.attack.inverse_mlp_steps
+    assert config_difference(old, now, ("attack",)) == (
+        f"attack.inverse_mlp_max_steps is 0 there, {now.attack.inverse_mlp_max_steps} here")
+    assert config_difference(old, now, ("attack",), ignore=("attack.inverse_mlp_max_steps",)) is None
+    assert config_difference(old, now, ("images", "attack.inverse_mlp_steps")) is None

@@ -144,3 +144,50 @@ def test_a_smaller_ninjadesc_starts_at_the_pca_of_the_base():
     with pytest.raises(NinjaError, match="out_dim"):
         NinjaNet(out_dim=256)
 
+
+
+def test_the_learned_inverse_trains_until_its_validation_error_stops_falling():
+    """``train_inverse_converged``: its first round is the fixed-budget fit, it stops after the first
+    two rounds in a row that each lower the best validation error by < 1 % (or at the cap), and it
+    keeps the best round."""
+    from ninjadesc.models.inverse import (INVERSE_CONVERGED_GAIN, INVERSE_PATIENCE, inverse_error,
+                                          train_inverse_converged, train_inverse_mlp)
+
+    g = torch.Generator().manual_seed(0)
+    mix = torch.randn(16, 16, generator=g)
+    base = torch.nn.functional.normalize(torch.randn(3000, 16, generator=g), dim=1)
+    ninja = torch.nn.functional.normalize(torch.tanh(base @ mix), dim=1)  # an invertible, non-linear map
+    tr, va = slice(0, 2500), slice(2500, None)
+    one, curve1 = train_inverse_converged(ninja[tr], base[tr], ninja[va], base[va], 30, 0, seed=3)
+    fixed = train_inverse_mlp(ninja[tr], base[tr], 30, seed=3)
+    with torch.no_grad():
+        assert torch.equal(one(ninja[va]), fixed(ninja[va]))  # max_steps ≤ one round: the fixed budget
+    assert curve1["steps"] == [30] and not curve1["converged"]
+
+    mlp, curve = train_inverse_converged(ninja[tr], base[tr], ninja[va], base[va], 30, 900, seed=3)
+    errs = curve["val_error"]
+    assert curve["steps"] == [30 * (i + 1) for i in range(len(errs))] and curve["steps_run"] == curve["steps"][-1]
+    best = [min(errs[:i + 1]) for i in range(len(errs))]
+    small = [(best[i - 1] - errs[i]) < INVERSE_CONVERGED_GAIN * best[i - 1] for i in range(1, len(errs))]
+    runs = [small[i:i + INVERSE_PATIENCE] for i in range(len(small) - INVERSE_PATIENCE + 1)]
+    first_stop = next((i for i, w in enumerate(runs) if all(w)), None)
+    if curve["converged"]:  # stopped at the first run of too-small gains
+        assert first_stop == len(small) - INVERSE_PATIENCE
+    else:  # or at the cap without one
+        assert curve["steps_run"] == 900 and first_stop is None
+    assert len(errs) > 1 and errs[-1] < errs[0]
+    with torch.no_grad():  # the weights kept are those of the best round
+        assert float(inverse_error(mlp(ninja[va]), base[va])) == pytest.approx(min(errs), rel=1e-6)
+    assert curve["best_step"] == curve["steps"][errs.index(min(errs))]
+
+
+def test_the_learned_inverse_refuses_validation_photos_without_keypoints():
+    from ninjadesc.models.inverse import train_inverse_converged
+
+    x = torch.nn.functional.normalize(torch.randn(50, 8), dim=1)
+    with pytest.raises(NinjaError, match="validation photos have no keypoints"):
+        train_inverse_converged(x, x, x[:0], x[:0], 5, 20, seed=0)
+    bad = x.clone()
+    bad[:, 0] = float("nan")
+    with pytest.raises(NinjaError, match="NaN or infinite"):
+        train_inverse_converged(bad, x, bad, x, 5, 5, seed=0)

@@ -444,6 +444,11 @@ def attack(images_all, split, skip_bad_images, train_images, val_images, test_im
                    allow_val_photos)
     click.echo(f"{spec} ({mode}): SSIM {m['ssim']:.3f}  PSNR {m['psnr']:.2f}  MAE {m['mae']:.4f} on {m['n_images']} "
                f"test images" + (f"; floor SSIM {floor:.3f}" if floor is not None else ""))
+    if "inverse_mlp" in m:
+        inv = m["inverse_mlp"]
+        click.echo(f"learned inverse: {inv['steps_run']} steps, "
+                   + ("converged" if inv["converged"] else "stopped at attack.inverse_mlp_max_steps, not converged")
+                   + f" (validation error {min(inv['val_error']):.4f} at step {inv['best_step']})")
 
 
 @cli.command("attack-report", epilog=example('ninjadesc attack-report attacks/raw attacks/l10 attacks/kponly --out attacks/side_by_side'), short_help='Lay attack folders side by side: table and grid.')

@@ -206,10 +206,16 @@ class AttackConf:
     steps: int = 25_000
     val_every: int = 1_000
     n_figure: int = 6  # test images shown in reconstructions.png
-    inverse_mlp_steps: int = 5_000  # the learned-inverse attack's MLP
+    # the learned-inverse attack's regressor trains in rounds of ``inverse_mlp_steps`` Adam steps, each
+    # followed by its error on the attacker's validation photos, until two rounds in a row each lower
+    # that error by less than 1 % or ``inverse_mlp_max_steps`` is reached (0: one round, a fixed
+    # budget); stage 3's Ψ starts from one round, and its probe (``joint_stage.probe_every``) fits one
+    inverse_mlp_steps: int = 5_000
+    inverse_mlp_max_steps: int = 50_000
     oracle_k: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])
     # the bench's attacks when --attacks is not given (a row's privacy is the worst case over them);
-    # the learned inverse recovers most of what the direct attack misses and costs ~2 min a row at cpu
+    # the learned inverse recovers most of what the direct attack misses; trained to convergence it
+    # costs up to ~20 min a row at cpu
     matrix: list[str] = field(default_factory=lambda: ["direct", "inverse-mlp"])
 
 
@@ -333,10 +339,19 @@ class Config:
         return self.images.size / self.images.detect_size
 
 
-def config_difference(have: Config, want: Config, sections: tuple[str, ...]) -> str | None:
+def config_difference(have: Config, want: Config, sections: tuple[str, ...],
+                      ignore: tuple[str, ...] = ()) -> str | None:
     """The first setting under ``sections`` (``"images"``, ``"runtime.seed"``, …) where two
-    configs differ, as a sentence; None where they agree."""
+    configs differ, as a sentence; None where they agree. ``ignore``: dotted settings inside those
+    sections that do not count (``"attack.inverse_mlp_steps"``)."""
     h_all, w_all = have.to_dict(), want.to_dict()
+    for key in ignore:
+        section, _, name = key.rpartition(".")
+        for d in (h_all, w_all):
+            for part in section.split(".") if section else ():
+                d = d.get(part) if isinstance(d, dict) else None
+            if isinstance(d, dict):
+                d.pop(name, None)
     for section in sections:
         h, w = h_all, w_all
         for part in section.split("."):
@@ -416,6 +431,10 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "attack.steps": 2_000,
         "attack.val_every": 250,
         "attack.inverse_mlp_steps": 2_000,
+        # the learned inverse in 2,000-step rounds until it converges on the attacker's validation
+        # photos: on the packaged model 2,000 fixed steps left it far from converged (gap closed on
+        # validation 35 % at 2,000 steps, 19 % at 16,000; docs/frontier.md); 32,000 is ~19 min on one thread
+        "attack.inverse_mlp_max_steps": 32_000,
         "eval.hp_patches_per_seq": 300,
         "eval.retrieval_distractors": 5_000,
         "eval.fpr95_pairs": 10_000,
@@ -496,6 +515,7 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "attack.val_every": 3,
         "attack.n_figure": 3,
         "attack.inverse_mlp_steps": 20,
+        "attack.inverse_mlp_max_steps": 60,
         "attack.matrix": ["direct"],
         "attack.oracle_k": [1, 4],
         "eval.hp_patches_per_seq": 40,
@@ -555,8 +575,12 @@ def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
 
 
 def _migrate(d: Any) -> Any:
-    """Read a config written before a key was renamed: ``joint_stage.inverse_weight`` was Ψ's weight
-    beside λ (Θ: L_util − λ·L_recon − w·L_inv); ``inverse_ratio`` is relative to λ, so it is w / λ."""
+    """Read a config written before a key was renamed or added: ``joint_stage.inverse_weight`` was Ψ's
+    weight beside λ (Θ: L_util − λ·L_recon − w·L_inv); ``inverse_ratio`` is relative to λ, so it is
+    w / λ. An ``attack.inverse_mlp_steps`` without ``inverse_mlp_max_steps`` was a fixed budget (one round)."""
+    att = d.get("attack") if isinstance(d, dict) else None
+    if isinstance(att, dict) and "inverse_mlp_steps" in att and "inverse_mlp_max_steps" not in att:
+        d = {**d, "attack": {**att, "inverse_mlp_max_steps": 0}}
     js = d.get("joint_stage") if isinstance(d, dict) else None
     if not isinstance(js, dict) or "inverse_weight" not in js:
         return d

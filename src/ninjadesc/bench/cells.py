@@ -33,7 +33,12 @@ log = logging.getLogger("ninjadesc")
 # the config sections each kind of cell depends on (runtime threads / device / amp only change speed)
 ATTACK_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "recon", "attack")
 UTILITY_SECTIONS = ("preset", "base", "base_weights", "images", "keypoints", "eval")
-LAM_SECTIONS = ("preset", *STAGES12_SECTIONS, "joint_stage", "runtime.seed")
+# (stage 3's Ψ starts from one round of the learned inverse: attack.inverse_mlp_steps)
+LAM_SECTIONS = ("preset", *STAGES12_SECTIONS, "joint_stage", "attack.inverse_mlp_steps", "runtime.seed")
+# ... and the attack settings an attack cell does not read: which attacks a bench runs, and the
+# learned inverse's budget everywhere but in the inverse-mlp cells
+NOT_READ_BY_ATTACKS = ("attack.matrix",)
+INVERSE_ONLY = ("attack.inverse_mlp_steps", "attack.inverse_mlp_max_steps")
 # SfM detects DoG keypoints with the keypoint settings (border, DoG threshold and orientation, …);
 # the working size and keypoint budget come from sfm (sfm_config), so images is not one of them
 SFM_SECTIONS = ("preset", "base", "base_weights", "keypoints", "sfm", "runtime.seed")
@@ -95,9 +100,10 @@ def lam_config(cfg: Config, lam: float) -> Config:
 
 
 def stale_reason(folder: Path, metrics: dict[str, Any], cfg: Config, sections: tuple[str, ...],
-                 expect: dict[str, Any] | None = None) -> str | None:
+                 expect: dict[str, Any] | None = None, ignore: tuple[str, ...] = ()) -> str | None:
     """Why a finished cell cannot be reused (None: it can): another protocol, another value of a
-    result key in ``expect`` (the attacker seed, the sequences; absent keys pass), or another setting."""
+    result key in ``expect`` (the attacker seed, the sequences; absent keys pass), or another setting
+    (of ``sections``, less ``ignore``)."""
     if metrics.get("protocol") != PROTOCOL_VERSION:
         return f"measured under protocol {metrics.get('protocol')}, not {PROTOCOL_VERSION}"
     for key, want in (expect or {}).items():
@@ -105,7 +111,12 @@ def stale_reason(folder: Path, metrics: dict[str, Any], cfg: Config, sections: t
             return f"{key} {metrics[key]!r}, not {want!r}"
     if not (folder / "config.yaml").is_file():
         return "no config.yaml beside its results"
-    return config_difference(Config.load(folder / "config.yaml"), cfg, sections)
+    return config_difference(Config.load(folder / "config.yaml"), cfg, sections, ignore)
+
+
+def attack_ignores(mode: str) -> tuple[str, ...]:
+    """The attack settings a cell of this attack mode does not read (:func:`stale_reason`'s ``ignore``)."""
+    return NOT_READ_BY_ATTACKS if mode == "inverse-mlp" else (*NOT_READ_BY_ATTACKS, *INVERSE_ONLY)
 
 
 def reusable(folder: Path, results: str, cfg: Config, sections: tuple[str, ...]) -> bool:
@@ -325,13 +336,13 @@ class Cells:
 
     def _cell(self, folder: Path, what: str, fn: Callable[[], Any], cfg: Config, sections: tuple[str, ...],
               expect: dict[str, Any] | None = None,
-              check: Callable[[dict[str, Any]], str | None] | None = None) -> None:
+              check: Callable[[dict[str, Any]], str | None] | None = None, ignore: tuple[str, ...] = ()) -> None:
         """Run ``fn`` unless ``folder`` holds a finished cell that nothing makes stale (``check``:
-        one more reason, from its results)."""
+        one more reason, from its results; ``ignore``: settings of ``sections`` that do not count)."""
         done = folder / "metrics.json"
         if done.is_file():
             m = read_json(done)
-            why = stale_reason(folder, m, cfg, sections, expect) or (check(m) if check else None)
+            why = stale_reason(folder, m, cfg, sections, expect, ignore) or (check(m) if check else None)
             if why is None:
                 log.info("bench: %s done, skipping", what)
                 return
@@ -372,7 +383,7 @@ class Cells:
         if spec != "mean-image":
             expect["steps"] = steps
         what = f"attack {spec}" + (f" ({name})" if name != "direct" else "") + (f" (seed {seed})" if seed is not None else "")
-        self._cell(folder, what, fn, cfg, sections, expect, self._same_test_photos)
+        self._cell(folder, what, fn, cfg, sections, expect, self._same_test_photos, attack_ignores(a["mode"]))
 
     def subspace_attack(self, base: str, m: int, name: str | None = None) -> None:
         """A subspace row's attack: ``attack/`` (None), or one of :meth:`subspace_attacks` in ``attack_<name>/``."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -14,6 +15,8 @@ from ninjadesc.bench.plan import execute, plan
 from ninjadesc.bench.summary import collect, summarise
 from ninjadesc.evaluation.spec import resolve
 from ninjadesc.jobs import Task
+
+log = logging.getLogger("ninjadesc")
 
 
 class Bench(Cells):
@@ -46,10 +49,11 @@ class Bench(Cells):
         return results
 
     def faces(self) -> tuple[dict[str, Any], list, list]:
-        """The direct attackers of every row scored on the face photos, with the face-detection
-        rate of their reconstructions: ``(rows, figure columns, figure captions)``."""
-        from ninjadesc.evaluation.attack import mean_image
-        from ninjadesc.evaluation.faces import FaceDetector, detection_rate, score_attackers
+        """The direct attackers of every row scored on the face photos, and the learned inverse of every
+        NinjaDesc row that ran it, with the face-detection rate of their reconstructions:
+        ``(rows, figure columns, figure captions)``."""
+        from ninjadesc.evaluation.attack import INVERSE_FILE, mean_image
+        from ninjadesc.evaluation.faces import FaceDetector, detection_rate, score_attackers, score_inverse
         from ninjadesc.evaluation.image_metrics import batch_metrics
 
         faces = self.face_images  # kept apart from the training photos (checked before the first cell)
@@ -59,12 +63,24 @@ class Bench(Cells):
         for base in self.bases:
             w, root = self.weights.get(base), self.out / base
             rows = [(f"raw:{base}", f"raw:{base}", root / "raw" / "attack")]
+            inverse = []
             for lam in self.lams:  # the run folder, or the --model's spec and its row's folder
                 spec, folder = self.row_cell(base, lam)
                 rows.append((f"{base} {lam_name(lam)}", spec, folder / "attack"))
+                if "inverse-mlp" in self.matrix_names(lam):
+                    cell = folder / "attack_inverse-mlp"
+                    if (cell / INVERSE_FILE).is_file():
+                        inverse.append((f"{base} {lam_name(lam)} (inverse-mlp)", spec, cell))
+                    else:  # measured before the cells kept their regressor
+                        log.warning("bench: faces: %s has no %s, so its learned inverse is not scored on faces; "
+                                    "delete the cell to redo it", cell, INVERSE_FILE)
             rows += [(f"kponly:{base}", f"kponly:{base}", root / "kponly" / "attack")]
+            cfg = self.base_cfg(base)
             targets, by_key = score_attackers(faces, [(k, resolve(spec, w), cell) for k, spec, cell in rows],
-                                              self.base_cfg(base), self.d.device, self.cache_dir, self.skip_bad)
+                                              cfg, self.d.device, self.cache_dir, self.skip_bad)
+            by_key.update(score_inverse(faces, [(k, resolve(spec, w), cell, self.raw_direct(base))
+                                                for k, spec, cell in inverse],
+                                        cfg, self.d.device, self.cache_dir, self.skip_bad))
             preds += list(by_key.items())
         mean = mean_image(self.images["train"], self.cfg, self.skip_bad)
         preds.append(("mean-image", mean.expand_as(targets).clone()))

@@ -198,7 +198,8 @@ def matrix_row(direct: dict[str, Any], matrix: dict[str, dict[str, Any]] | None,
     each paired per photo against ``raw`` (raw's direct attacker of the same seed) and the ``floors``
     (per-image SSIMs of keypoints only and the mean image at that seed).
 
-    ``attacks``: ``{name: {ssim, psnr, mae, wall_s, gap_closed, ci}}``; ``worst_case``: ``{attack,
+    ``attacks``: ``{name: {ssim, psnr, mae, wall_s, gap_closed, ci}}`` (the learned inverse's also
+    ``regressor: {steps_run, converged}``); ``worst_case``: ``{attack,
     ssim, ssim_ci, gap_closed, ci}``, the attack leaving the least of the gap closed, with the
     interval of :func:`~ninjadesc.evaluation.stats.worst_case_privacy`. Gap closed and its intervals
     are in %; the row's own ``ssim`` and ``gap_closed_pct`` stay the direct attack's over all seeds."""
@@ -215,6 +216,8 @@ def matrix_row(direct: dict[str, Any], matrix: dict[str, dict[str, Any]] | None,
         attacks[name] = {"ssim": m["ssim"], "psnr": m["psnr"], "mae": m["mae"], "wall_s": m.get("wall_s"),
                          "steps": m.get("steps"), "arch": m.get("arch"),
                          "gap_closed": pct(p["gap_closed"]), "ci": pct(p["ci"])}
+        if "inverse_mlp" in m:  # the learned inverse's regressor: its steps, and whether it converged
+            attacks[name]["regressor"] = {k: m["inverse_mlp"][k] for k in ("steps_run", "converged")}
     w = priv["worst_case"]
     worst = {"attack": w["attack"], "ssim": w["ssim"],
              "ssim_ci": mean_ci(cells[w["attack"]]["per_image"]["ssim"], seed),

@@ -48,7 +48,7 @@ from ninjadesc.evaluation.image_metrics import batch_metrics, summarise
 from ninjadesc.evaluation.spec import Descriptor
 from ninjadesc.features.samples import SampleSet
 from ninjadesc.inverter import InversionBudget, predict, to_channels_last, train_inversion
-from ninjadesc.models.inverse import train_inverse_mlp
+from ninjadesc.models.inverse import train_inverse_converged
 from ninjadesc.models.inversion import build_inversion
 from ninjadesc.plots import image_grid
 from ninjadesc.utils import NinjaError, amp_dtype, environment, make_generator, read_json, write_json
@@ -329,7 +329,14 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
                 dist_vs_k[str(k)] = float((est[f"oracle@{k}"] - true_base).norm(dim=1).mean())
             meta["distance_vs_k"] = dist_vs_k
         else:
-            mlp = train_inverse_mlp(db_ninja, db_base, cfg.attack.inverse_mlp_steps, seed)
+            # trained until its error on the attacker's validation photos stops falling
+            val_base, val_ninja = _database(descriptor, val_images, cfg, cache_dir, skip_bad, False)
+            mlp, meta["inverse_mlp"] = train_inverse_converged(
+                db_ninja, db_base, val_ninja, val_base, cfg.attack.inverse_mlp_steps,
+                cfg.attack.inverse_mlp_max_steps, seed)
+            if d.is_main:  # so that new photos (faces) can be attacked the same way
+                save_weights(out / INVERSE_FILE, {"mlp": mlp},
+                             {"in_dim": str(db_ninja.shape[1]), "out_dim": str(db_base.shape[1])})
             with torch.no_grad():
                 est = {"inverse-mlp": mlp(private)}
         meta["database_size"] = int(db_base.shape[0])
@@ -407,6 +414,7 @@ def recovered_cosine(recovered: SampleSet, true: SampleSet) -> dict[str, Any]:
             "recovered_cosine_per_image": per}
 
 
+INVERSE_FILE = "inverse_mlp.safetensors"  # an inverse-mlp cell's regressor (its raw attacker is raw's cell)
 CONVERGED_GAIN = 0.005  # val SSIM gained over the last quarter of the steps below this: converged
 
 

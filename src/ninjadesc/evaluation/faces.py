@@ -93,6 +93,46 @@ def load_attacker(cell: Path) -> torch.nn.Module:
     return phi.eval()
 
 
+def load_inverse(cell: Path) -> torch.nn.Module:
+    """The learned inverse an ``inverse-mlp`` attack cell fitted (``inverse_mlp.safetensors``), in eval mode."""
+    from safetensors import safe_open
+
+    from ninjadesc.engine import load_weights
+    from ninjadesc.evaluation.attack import INVERSE_FILE
+    from ninjadesc.models.inverse import InverseMLP
+
+    file = Path(cell) / INVERSE_FILE
+    if not file.is_file():
+        raise NinjaError(f"{cell} holds no learned inverse ({INVERSE_FILE}); rerun its inverse-mlp attack")
+    with safe_open(str(file), "pt") as f:  # the regressor's shape, to build it before loading
+        meta = f.metadata() or {}
+    mlp = InverseMLP(int(meta["in_dim"]), out_dim=int(meta["out_dim"]))
+    load_weights(file, {"mlp": mlp})
+    return mlp.eval()
+
+
+def score_inverse(images, rows: list[tuple[str, Any, Path, Path]], cfg, device: torch.device | str = "cpu",
+                  cache_dir=None, skip_bad: bool = False, tag: str = "faces") -> dict[str, torch.Tensor]:
+    """The learned-inverse attack on new photos: ``rows`` of ``(key, descriptor, inverse-mlp cell,
+    raw attacker's cell)``; each photo's base descriptors are encoded by the row's NinjaNet, mapped
+    back by the cell's regressor and inverted by raw's attacker → reconstructions ``(N, 3, S, S)``."""
+    from ninjadesc.evaluation.spec import Descriptor
+    from ninjadesc.features.samples import SampleSet
+    from ninjadesc.inverter import predict
+    from ninjadesc.utils import amp_dtype
+
+    amp = amp_dtype(cfg.runtime.amp, torch.device(device))
+    preds = {}
+    for key, desc, cell, raw_cell in rows:
+        raw = Descriptor(f"raw:{desc.base.name}", "raw", base=desc.base)
+        s = raw.samples(images, cfg, False, cache_dir, skip_bad, tag)
+        est = SampleSet(s.images, s.px, torch.zeros_like(s.desc), s.valid, s.names, s.flipped)
+        with torch.no_grad():
+            est.desc[s.valid] = load_inverse(cell)(desc.encode(s.desc[s.valid]))
+        preds[key] = predict(load_attacker(raw_cell), est, cfg.attack.batch, device, amp)
+    return preds
+
+
 def score_attackers(images, rows: list[tuple[str, Any, Path]], cfg, device: torch.device | str = "cpu",
                     cache_dir=None, skip_bad: bool = False, tag: str = "faces"
                     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:

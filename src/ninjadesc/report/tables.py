@@ -79,6 +79,7 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
             + (f", the default {len(train_seeds)} training seeds" if len(train_seeds) > 1 else ", one training seed")
             + (f" (`{results['model']}` was trained before the bench, which attacked and matched it)"
                if results.get("model") else "")
+            + _regressor_note(ninja)
             + ". Intervals: 95 % paired bootstrap over the test photos"
             + (" and training seeds" if len(train_seeds) > 1 else "")
             + "; the worst case is each attack at attacker seed "
@@ -91,6 +92,15 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
     if subs:
         note += "\n\n" + " ".join(_against_baseline(ninja, x) for x in subs) + "\n"
     return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def _regressor_note(row: dict[str, Any]) -> str:
+    """How long the row's learned inverse trained (a bench from before it recorded that: nothing)."""
+    reg = ((row.get("attacks") or {}).get("inverse-mlp") or {}).get("regressor")
+    if not reg:
+        return ""
+    how = "until its validation error stopped falling" if reg["converged"] else "to its step cap, not converged"
+    return f"; the learned inverse's regressor trained {how} ({reg['steps_run']:,} steps)"
 
 
 # MMA@3 shares (% of raw) this close count as matched utility: over three training seeds the
