@@ -275,9 +275,10 @@ def test_speed_sections_write_the_results_contract(tmp_path):
     assert info["auto"] == auto_path()
     rows = {(r["batch"], r["path"]): r for r in saved["encode"]}
     assert all(rows[b, "auto"]["per_s"] == rows[b, info["auto"]]["per_s"] for b in (500, 3000))
-    # bf16 paths are marked emulated exactly where bf16 products measured slower than fp32 ones
+    # bf16 paths are marked emulated exactly where the probe measured bf16 products slower than fp32
+    # ones (the decision's own figures: the rows are timed again, and under load may order otherwise)
     assert all(r["emulated"] == (info["bf16_emulated"] and "bf16" in r["path"]) for r in saved["encode"])
-    assert info["bf16_emulated"] == (rows[500, "mm_bf16"]["per_s"] < rows[500, "mm_fp32"]["per_s"])
+    assert info["bf16_emulated"] == (info["probe_per_s"]["mm_bf16"] < info["probe_per_s"]["mm_fp32"])
     assert {(r["n"], r["precision"]) for r in saved["match"]} == {(200, "fp32"), (200, "bf16")}
     assert saved["convert"]["fp32"]["descriptors"] == 1200
     assert ("bf16" in saved["convert"]) == (not info["bf16_emulated"])

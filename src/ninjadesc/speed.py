@@ -144,6 +144,7 @@ def encode_throughput(cfg: Config, batches: list[int], repeats: int, row_s: floa
         rows.append({**v, "path": "auto", "chose": auto})
     return {"shapes": shapes, "chunk_rows": CHUNK_ROWS, "onnxruntime": ort is not None, "rows": rows,
             "cache_roofline": cache, "auto": auto, "bf16_emulated": emulated, "native_bf16": native_bf16(),
+            "probe_per_s": {k: v["per_s"] for k, v in probe.items()},
             "row_seconds": row_s, "residual": bool(cfg.ninja.residual)}
 
 
