@@ -115,5 +115,9 @@ def test_summary_table_states_the_leak_its_interval_and_the_share():
     assert "closes 50 % [20, 80] of that gap" in t and "one attacker seed each)" in t
     m["ci"]["gap_closed"] = None  # undefined where resamples put raw at or below the floor
     assert "closes 50 % of that gap" in summary_table(m) and "has none" in summary_table(m)
+    assert "strongest attack" not in summary_table(m)
+    m["worst_case_on_test"] = {"attack": "inverse-mlp", "gap_closed": 16.6}  # a packaged model's card
+    assert "strongest attack measured on the project's test photos (inverse-mlp)" in summary_table(m)
+    assert "only 17 % of the gap" in summary_table(m)
     m["gap_raw_minus_kponly"], m["gap_closed"] = 0.005, 2.0
     assert "too weak to tell" in summary_table(m)

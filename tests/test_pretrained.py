@@ -133,6 +133,65 @@ def test_audit_on_a_small_folder(models, photo_sets, tmp_path):
     assert r.exit_code == 2 and "--overwrite" in r.output
 
 
+
+def test_a_later_bench_of_the_packaged_model_goes_into_its_card(models, photo_sets, sequences, tmp_path, monkeypatch):
+    """`card --add-bench`: a bench of pretrained:NAME (a stronger attack) is recorded beside the
+    packaging bench's figures, becomes the card's current figures (info, audit), and leaves the
+    model's files as they were; a bench of anything else is refused."""
+    from ninjadesc import pretrained
+
+    root = tmp_path / "models"
+    shutil.copytree(models["root"], root)
+    monkeypatch.setenv("NINJADESC_PRETRAINED", str(root))
+    folder = root / "tiny"
+    before = json.loads((folder / "card.json").read_text())
+    bench = tmp_path / "later"
+    r = CliRunner().invoke(cli, bench_args(photo_sets, sequences, bench, "--model", "pretrained:tiny", "--attacks",
+                                           "direct,inverse-mlp", "--preset", "tiny", "--set", "joint_stage.lam=1.0"))
+    assert r.exit_code == 0, r.output
+    res = json.loads((bench / "results.json").read_text())
+    assert res["model_ninjanet_sha256"] == sha256(folder / "ninjanet.safetensors")
+    row = res["bases"]["sift"]["rows"]["lam_1"]
+    for _ in range(2):  # recording the same bench twice keeps one record
+        r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench", str(bench / "results.json")])
+        assert r.exit_code == 0, r.output
+    card = pretrained.verify(folder)  # every file still matches its checksum
+    assert card["figures"] == before["figures"] and card["files"] == before["files"]
+    (later,) = card["later_benches"]
+    f = later["figures"]
+    assert later["command"] == res["command"] and later["weights_checked"] is True
+    assert f["worst_case"] == row["worst_case"] and f["gap_closed_pct"] == row["gap_closed_pct"]
+    assert f["attackers"]["raw"]["ssim"] == res["bases"]["sift"]["rows"]["raw"]["ssim"]
+    assert f["inverse_regressor"] == row["attacks"]["inverse-mlp"]["regressor"]
+    assert pretrained.current_figures(card) == f
+    assert "later bench (the latest" in r.output and f"worst case {row['worst_case']['gap_closed']:.0f} %" in r.output
+    r = CliRunner().invoke(cli, ["info"])
+    assert json.loads(r.output)["pretrained"]["pretrained:tiny"]["later_benches"][0]["figures"] == f
+    # the audit reports the card's current worst case beside its packaged attackers' figures
+    r = CliRunner().invoke(cli, ["audit", "--images", str(photo_sets["test"]), "--model", "tiny",
+                                 "--out", str(tmp_path / "audit")])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "audit" / "metrics.json").read_text())
+    assert m["worst_case_on_test"] == row["worst_case"]
+    assert m["attackers"]["test_figures"] == before["figures"]["attackers"]
+    # refused: the packaging bench (it trained its model), a bench of other weights under the name
+    r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench", str(models["bench"] / "results.json")])
+    assert r.exit_code == 2 and "trained its own models" in r.output
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**res, "model_ninjanet_sha256": "0" * 64}))
+    r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench", str(other)])
+    assert r.exit_code == 2 and "benched other weights" in r.output
+    assert pretrained.verify(folder)["later_benches"] == card["later_benches"]
+
+
+def test_the_audit_states_a_stronger_attack_only_where_one_was_measured():
+    from ninjadesc.evaluation.audit import worst_case_line
+
+    assert worst_case_line({"worst_case_on_test": None}) == ""
+    assert worst_case_line({"worst_case_on_test": {"attack": "direct", "gap_closed": 70.0}}) == ""
+    line = worst_case_line({"worst_case_on_test": {"attack": "inverse-mlp", "gap_closed": 16.6}})
+    assert "(inverse-mlp)" in line and "only 17 % of the gap" in line
+
 def test_demo_shows_the_packaged_model_without_training(models, tmp_path):
     out = tmp_path / "demo"
     r = CliRunner().invoke(cli, ["demo", "--model", "tiny", "--out", str(out)])

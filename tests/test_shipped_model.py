@@ -13,6 +13,7 @@ from ninjadesc.cli import cli
 from ninjadesc.features.featurefile import read_features
 
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "cpu-sift.json"
+README_BENCH = RESULTS.with_name("cpu-sift-subspace.json")  # a later bench of it, with the converged inverse
 
 
 @pytest.fixture
@@ -34,6 +35,12 @@ def test_the_shipped_model_is_intact_and_its_card_is_the_readme_bench(shipped):
     assert f["attackers"]["ninjadesc"]["ssim"] == rows[f"lam_{lam:g}"]["ssim"]
     assert f["worst_case"] == rows[f"lam_{lam:g}"]["worst_case"]
     assert all(0 < a["ssim"] < 1 for a in f["attackers"].values())
+    # its current figures are the README's: the later bench recorded with `ninjadesc card --add-bench`
+    later = json.loads(README_BENCH.read_text())
+    now = pretrained.current_figures(card)
+    assert card["later_benches"][-1]["command"] == later["command"] and later["model"] == "pretrained:sift"
+    assert now["worst_case"] == later["bases"]["sift"]["rows"][f"lam_{lam:g}"]["worst_case"]
+    assert now["worst_case"]["attack"] == "inverse-mlp" and now["worst_case"]["gap_closed"] < f["worst_case"]["gap_closed"]
     assert sum(p.stat().st_size for p in shipped.rglob("*") if p.is_file()) < 25e6  # the wheel's budget
 
 

@@ -795,6 +795,26 @@ def package(bench, base, name, out, fp16, fp16_tolerance, test_images, licence, 
     click.echo(card_text(card))
 
 
+@cli.command(epilog=example('ninjadesc card --model sift --add-bench bench_sift/results.json'),
+             short_help="A packaged model's card; record a later bench of it.")
+@click.option("--model", default="sift", show_default=True,
+              help="packaged model name (`ninjadesc info` lists them) or its folder")
+@click.option("--add-bench", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="results.json of `ninjadesc bench --model pretrained:NAME`: record its test figures in the card")
+def card(model, add_bench) -> None:
+    """Print a packaged model's card. With --add-bench, first record a later bench of the model (a
+    stronger attack, another machine) beside the figures of the bench that packaged it; the card then
+    reports the later one as the current figures. The model's files are checked and left as they are."""
+    from ninjadesc.pretrained import CARD, add_bench as record, card_text, model_dir, verify
+
+    folder = Path(model) if (Path(model) / CARD).is_file() else model_dir(model)
+    if add_bench:
+        c = record(folder, Path(add_bench), shlex.join(["ninjadesc", *sys.argv[1:]]))
+    else:
+        c = verify(folder)
+    click.echo(card_text(c))
+
+
 @cli.command(epilog=example('ninjadesc info'), short_help='Versions, machine, and the registered bases and presets.')
 def info() -> None:
     """Library versions, machine, the registries (bases, presets, architectures) and the packaged models' cards."""

@@ -37,6 +37,7 @@ from ninjadesc.data.sequences import read_sequences
 from ninjadesc.data.skimage_photos import SOURCES, write_demo_images, write_demo_pairs
 from ninjadesc.engine import DistInfo
 from ninjadesc.evaluation.attack import run_attack
+from ninjadesc.evaluation.audit import worst_case_line
 from ninjadesc.evaluation.mma import evaluate_mma, match_errors, mutual_nn, to_native
 from ninjadesc.evaluation.spec import Descriptor, features_for_image, resolve
 from ninjadesc.evaluation.stats import mean_ci, paired_privacy
@@ -120,7 +121,7 @@ def run_packaged_demo(out: Path, name: str = "sift", cache_dir: str | Path | Non
         **{f"attack_{k}": {"ssim": r["ssim"], "ssim_ci": r["ssim_ci"], "n_images": a["n_images"], "steps": steps,
                            "face_detect_rate": r["face_detect_rate"]} for k, r in a["rows"].items()},
         **_leak_and_utility(out, a["per_image"]["ssim"], specs, pairs_dir, cfg),
-        "attackers": a["attackers"], "caveat": a["caveat"],
+        "attackers": a["attackers"], "caveat": a["caveat"], "worst_case_on_test": a["worst_case_on_test"],
         "images": {"test": list(test.names)}, "sources": SOURCES,
         "figures": {**_figures(out), "audit": str(out / "audit" / "report.html")},
         "wall_s": time.perf_counter() - t0, "environment": environment(),
@@ -226,6 +227,8 @@ def summary_table(m: dict[str, Any]) -> str:
                      f"{interval('gap_closed', 100, '.0f')} of that gap")
         lines.append(f"(95 % intervals over the {m['attack_raw']['n_images']} photos, one attacker seed each"
                      + ("" if ci.get("gap_closed") else "; the share has none where the leak's reaches zero") + ")")
+    if worst_case_line(m):
+        lines.append(worst_case_line(m))
     return "\n".join(lines)
 
 

@@ -13,7 +13,9 @@ One packaged model is a run folder plus the fresh attackers a bench trained besi
                             output) and ``kponly`` (keypoint positions only)
 
 Every file is checked against the card's checksum before it is used: a damaged or edited file is
-refused with its name, never loaded. :func:`build` writes such a folder from a finished bench.
+refused with its name, never loaded. :func:`build` writes such a folder from a finished bench;
+:func:`add_bench` records the figures of a later bench of the packaged model (``bench --model
+pretrained:NAME``, e.g. with a stronger attack) in its card, beside the packaging bench's.
 """
 
 from __future__ import annotations
@@ -127,16 +129,36 @@ def card_text(card: dict[str, Any]) -> str:
         att = f.get("attackers") or {}
         lines.append("  test figures: attacker SSIM " + ", ".join(
             f"{k} {a['ssim']:.3f}{ci(a.get('ssim_ci'))}" for k, a in att.items()))
-        wc = f.get("worst_case") or {}
-        if f.get("gap_closed_pct") is not None:
-            lines.append(f"  gap closed: direct {f['gap_closed_pct']:.0f} %"
-                         + (f", worst case {wc['gap_closed']:.0f} % ({wc['attack']})" if wc.get("gap_closed") is not None
-                            else "")
-                         + (f"; MMA@3 {f['mma3_pct_of_raw']:.1f} % of raw" if f.get("mma3_pct_of_raw") is not None else "")
-                         + (f"; FPR95 {100 * f['fpr95']:.1f} %" if f.get("fpr95") is not None else ""))
+        lines += _figure_lines(f)
+    later = card.get("later_benches") or []
+    for i, b in enumerate(later):
+        latest = " (the latest: these figures supersede the ones above)" if i == len(later) - 1 else ""
+        lines.append(f"  later bench{latest}: {b.get('command', '')}")
+        lines += _figure_lines(b.get("figures") or {})
     for c in card.get("commands") or []:
         lines.append(f"  reproduce: {c}")
     return "\n".join(lines)
+
+
+def _figure_lines(f: dict[str, Any]) -> list[str]:
+    """One bench's privacy, utility and face figures, as card lines."""
+    wc = f.get("worst_case") or {}
+    lines = []
+    if f.get("gap_closed_pct") is not None:
+        reg = f.get("inverse_regressor") or {}
+        reg = f", its regressor {reg['steps_run']:,} steps" if wc.get("attack") == "inverse-mlp" and reg.get("steps_run") else ""
+        lines.append(f"  gap closed: direct {f['gap_closed_pct']:.0f} %"
+                     + (f", worst case {wc['gap_closed']:.0f} % ({wc['attack']}{reg})" if wc.get("gap_closed") is not None
+                        else "")
+                     + (f"; MMA@3 {f['mma3_pct_of_raw']:.1f} % of raw" if f.get("mma3_pct_of_raw") is not None else "")
+                     + (f"; FPR95 {100 * f['fpr95']:.1f} %" if f.get("fpr95") is not None else ""))
+    faces = [(what, f.get(key)) for key, what in (("faces", "its fresh attacker's"),
+                                                  ("faces_inverse", "the learned inverse's")) if f.get(key)]
+    if faces:
+        lines.append("  faces found in " + ", ".join(
+            f"{round(x['face_detect_rate'] * x['n_images'])} of {x['n_images']} of {what}" for what, x in faces)
+            + " reconstructions")
+    return lines
 
 
 # --------------------------------------------------------------------------- building one
@@ -218,7 +240,6 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
     bench, out = Path(bench), Path(out)
     res, run, bench_cells = _bench_cells(bench, base)
     lam = res["headline_lambda"]
-    rows = res["bases"][base]["rows"]
     if out.exists() and any(out.iterdir()):
         raise NinjaError(f"{out} is not empty; give a new folder")
     name = name or base
@@ -249,17 +270,7 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
     from ninjadesc.data.images import fingerprint_of
 
     cfg = Config.load(run / "config.yaml")
-    r = rows[f"lam_{lam:g}"]
-    figures = {
-        "test_photos": res["images"]["test"], "sequences": res.get("sequences"),
-        "attackers": {k: {"ssim": rows[key]["ssim"], "ssim_ci": rows[key].get("ssim_ci")}
-                      for k, key in (("raw", "raw"), ("ninjadesc", f"lam_{lam:g}"), ("kponly", "kponly"))},
-        "floor_ssim": res["bases"][base]["floor_ssim"], "gap_closed_pct": r.get("gap_closed_pct"),
-        "gap_closed_ci_pct": r.get("gap_closed_ci_pct"), "worst_case": r.get("worst_case"),
-        "mma3_pct_of_raw": None if r.get("mma@3_change_pct") is None else 100.0 + r["mma@3_change_pct"],
-        "fpr95": r.get("fpr95"), "faces": (res.get("faces") or {}).get(f"{base} lam_{lam:g}"),
-        "attack_budget": {k: res["config"]["attack"].get(k) for k in ("arch", "widths", "steps", "batch", "lr")},
-    }
+    figures = bench_figures(res, base, lam)
     train = photos.get("train") or {}
     card = {
         "name": name, "base": base, "lambda": lam, "preset": cfg.preset,
@@ -272,4 +283,68 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
     }
     card["files"] = {str(p.relative_to(out)): sha256(p) for p in sorted(out.rglob("*")) if p.is_file()}
     write_json(out / CARD, card)
+    return card
+
+
+def bench_figures(res: dict[str, Any], base: str, lam: float) -> dict[str, Any]:
+    """The card's test figures of a bench's ``results.json`` (``res``) for its λ row of ``base``:
+    the direct attackers' SSIMs (raw, this row, keypoints only), the floor, the direct and worst-case
+    gap closed, utility, and the face-detection rates of the row's fresh attacker and (where the
+    bench ran it) its learned inverse."""
+    rows = res["bases"][base]["rows"]
+    key = f"lam_{lam:g}"
+    r = rows[key]
+    faces = res.get("faces") or {}
+    return {
+        "test_photos": res["images"]["test"], "sequences": res.get("sequences"),
+        "attackers": {k: {"ssim": rows[row]["ssim"], "ssim_ci": rows[row].get("ssim_ci")}
+                      for k, row in (("raw", "raw"), ("ninjadesc", key), ("kponly", "kponly")) if row in rows},
+        "floor_ssim": res["bases"][base]["floor_ssim"], "gap_closed_pct": r.get("gap_closed_pct"),
+        "gap_closed_ci_pct": r.get("gap_closed_ci_pct"), "worst_case": r.get("worst_case"),
+        "inverse_regressor": ((r.get("attacks") or {}).get("inverse-mlp") or {}).get("regressor"),
+        "mma3_pct_of_raw": None if r.get("mma@3_change_pct") is None else 100.0 + r["mma@3_change_pct"],
+        "fpr95": r.get("fpr95"), "faces": faces.get(f"{base} {key}"),
+        "faces_inverse": faces.get(f"{base} {key} (inverse-mlp)"),
+        "attack_budget": {k: res["config"]["attack"].get(k) for k in ("arch", "widths", "steps", "batch", "lr")},
+    }
+
+
+def current_figures(card: dict[str, Any]) -> dict[str, Any]:
+    """The card's current test figures: its latest later bench's (:func:`add_bench`), else the
+    packaging bench's."""
+    later = card.get("later_benches") or []
+    return (later[-1].get("figures") if later else card.get("figures")) or {}
+
+
+def add_bench(folder: Path, results_file: Path, command: str | None = None) -> dict[str, Any]:
+    """Record in packaged model ``folder``'s card the test figures of a later bench of that model
+    (``results_file``: the ``results.json`` of ``ninjadesc bench --model pretrained:NAME``), after
+    the packaging bench's, which stay (they describe the packaged attackers). A bench with the same
+    command replaces its earlier record. The model's files are verified first and stay as they are;
+    returns the new card."""
+    folder = Path(folder)
+    card = verify(folder)
+    res = read_json(Path(results_file))
+    want = f"{PREFIX}{card['name']}"
+    if res.get("model") != want:
+        got = f"benched {res['model']}" if res.get("model") else "trained its own models"
+        raise NinjaError(f"{results_file} {got}, not {want}: record a bench run with --model {want}")
+    if card["base"] not in res.get("bases", {}):
+        raise NinjaError(f"{results_file} has no base {card['base']!r} (it has {', '.join(res.get('bases', {}))})")
+    sha = res.get("model_ninjanet_sha256")
+    if sha is not None and sha != card["files"].get("ninjanet.safetensors"):
+        raise NinjaError(f"{results_file} benched other weights under the name {want} (NinjaNet sha256 {sha[:12]}…, "
+                         f"this model's {card['files'].get('ninjanet.safetensors', '?')[:12]}…): not this model's figures")
+    lam = res.get("headline_lambda")
+    if lam != card["lambda"] or f"lam_{lam:g}" not in res["bases"][card["base"]]["rows"]:
+        raise NinjaError(f"{results_file} has no row for the packaged model's λ = {card['lambda']:g}")
+    entry = {"command": res.get("command"), "environment": res.get("environment"),
+             "weights_checked": sha is not None,  # benches before the check did not record the weights' sha256
+             "figures": bench_figures(res, card["base"], lam)}
+    if command:
+        entry["recorded_by"] = command
+    card = {**card, "later_benches": [b for b in card.get("later_benches") or [] if b.get("command") != entry["command"]]
+            + [entry]}
+    write_json(folder / CARD, card)
+    _verified.pop(folder.resolve(), None)
     return card

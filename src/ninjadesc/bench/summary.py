@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ninjadesc.bench.cells import attack_folder, lam_name, record_floor, subspace_row
+from ninjadesc.bench.cells import MODEL_FILE, attack_folder, lam_name, record_floor, subspace_row
 from ninjadesc.evaluation.attack import load_attack
 from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean, worst_case_privacy
 from ninjadesc.utils import NinjaError, environment, read_json
@@ -254,6 +254,9 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                            "images": {k: len(v) for k, v in bench.images.items()},
                            "sequences": ", ".join(map(str, bench.sequences)), "config": bench.cfg.to_dict(),
                            "baselines": bench.baselines, "model": bench.model}
+    if bench.model is not None:  # which weights the name stood for (a packaged model's card checks it)
+        claim = bench.run_dir(bench.bases[0], bench.lams[0]) / MODEL_FILE
+        out["model_ninjanet_sha256"] = read_json(claim)["ninjanet_sha256"] if claim.is_file() else None
     total = 0.0
     mean_wall = 0.0
     for base, b in per_base.items():

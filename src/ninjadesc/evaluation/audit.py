@@ -41,7 +41,7 @@ def run_audit(images, out: Path, name: str = "sift", cache_dir=None, skip_bad: b
     from ninjadesc.evaluation.spec import resolve
     from ninjadesc.evaluation.stats import mean_ci
     from ninjadesc.plots import embed_png, image_grid
-    from ninjadesc.pretrained import PREFIX, attacker_dir, model_dir, verify
+    from ninjadesc.pretrained import PREFIX, attacker_dir, current_figures, model_dir, verify
 
     t0 = time.perf_counter()
     folder = model_dir(name)
@@ -86,6 +86,7 @@ def run_audit(images, out: Path, name: str = "sift", cache_dir=None, skip_bad: b
         "attackers": {"training_photos": card["training"]["photos"], "budget": (card.get("figures") or {}).get("attack_budget"),
                       "test_figures": attackers, "card": str(folder / "card.json")},
         "caveat": CAVEAT,
+        "worst_case_on_test": current_figures(card).get("worst_case"),
     }
     write_json(out / "metrics.json", metrics)
     def cells(title: str, r: dict[str, Any]) -> str:
@@ -97,6 +98,8 @@ def run_audit(images, out: Path, name: str = "sift", cache_dir=None, skip_bad: b
     gap_txt = ("" if metrics["gap_closed_pct"] is None else
                f"<p>NinjaDesc closes {metrics['gap_closed_pct']:.0f} % of the gap between raw {html.escape(base)} and "
                f"keypoints only on these photos.</p>")
+    if worst_case_line(metrics):
+        gap_txt += f"<p><b>{html.escape(worst_case_line(metrics))}</b></p>"
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>ninjadesc audit</title><style>"
             f"body{{font-family:sans-serif;max-width:1000px;margin:2em auto}}td,th{{border:1px solid #ccc;"
             f"padding:3px 8px}}table{{border-collapse:collapse}}img{{max-width:100%}}</style></head><body>"
@@ -108,6 +111,16 @@ def run_audit(images, out: Path, name: str = "sift", cache_dir=None, skip_bad: b
     return metrics
 
 
+def worst_case_line(m: dict[str, Any]) -> str:
+    """The packaged model's worst case on the project's test photos (its card), where it was measured
+    with an attack stronger than these direct attackers; empty otherwise."""
+    wc = m.get("worst_case_on_test") or {}
+    if wc.get("gap_closed") is None or wc.get("attack") == "direct":
+        return ""
+    return (f"The strongest attack measured on the project's test photos ({wc['attack']}) leaves NinjaDesc closing "
+            f"only {wc['gap_closed']:.0f} % of the gap: it recovers more than the attackers above.")
+
+
 def format_audit(m: dict[str, Any]) -> str:
     """A few lines for the terminal."""
     lines = [f"audited {m['n_images']} photos with {m['model']} ({m['seconds_per_photo']:.1f} s per photo):"]
@@ -117,5 +130,7 @@ def format_audit(m: dict[str, Any]) -> str:
         lines.append(f"  {title.format(base=m['base']):<24} SSIM {r['ssim']:.3f}{face}")
     if m["gap_closed_pct"] is not None:
         lines.append(f"  NinjaDesc closes {m['gap_closed_pct']:.0f} % of the raw → keypoints-only gap")
+    if worst_case_line(m):
+        lines.append(worst_case_line(m))
     lines.append(m["caveat"])
     return "\n".join(lines) + "\n"
