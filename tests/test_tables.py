@@ -49,3 +49,48 @@ def test_the_baseline_sentence_names_who_is_ahead_only_on_both_axes():
     tie = _against_baseline(ninja, row(33.0, [31.0, 34.0], -2.1, 2))
     assert tie.startswith("At matched utility neither NinjaDesc nor the m = 2 subspaces hide more")
     assert "lack a worst case" in _against_baseline(ninja, row(None, None, -40.0, 2))
+
+
+def _bench_results(model=None, lam_rows=(), sub_rows=()):
+    """A bench's results.json reduced to what the frontier reads: rows with MMA@3 change and a worst case."""
+    rows = {"raw": {"ssim": 0.5}}
+    for lam, mma, worst, direct in lam_rows:
+        rows[f"lam_{lam:g}"] = {"lambda": lam, "mma@3_change_pct": mma - 100.0, "gap_closed_pct": direct,
+                                "gap_closed_ci_pct": [direct - 2, direct + 2],
+                                "worst_case": {"attack": "inverse-mlp", "gap_closed": worst, "ci": [worst - 1, worst + 1]}}
+    for m, mma, worst in sub_rows:
+        rows[f"subspace_m{m}"] = {"subspace_dim": m, "mma@3_change_pct": mma - 100.0, "gap_closed_pct": worst,
+                                  "worst_case": {"attack": "nearest", "gap_closed": worst, "ci": None}}
+    rows["lam_0"] = {"lambda": 0.0, "mma@3_change_pct": None, "worst_case": None}  # no utility: not a point
+    return {"model": model, "bases": {"sift": {"rows": rows}}}
+
+
+def test_the_frontier_puts_every_benchs_rows_in_one_figure_once(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+    from PIL import Image
+
+    from ninjadesc.cli import cli
+    from ninjadesc.report.frontier import collect, frontier_table
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(_bench_results("pretrained:sift", [(10.0, 97.6, 16.6, 71.3)], [(2, 97.9, 32.9)])))
+    b.write_text(json.dumps(_bench_results(None, [(10.0, 98.3, 29.4, 82.0), (100.0, 90.0, 40.0, 85.0)],
+                                           [(2, 97.9, 32.9)])))
+    pts = collect([a, b], ["packaged"])
+    assert [p["label"] for p in pts] == ["packaged", "sift subspaces m = 2", "sift λ = 10", "sift λ = 100"]
+    assert pts[0]["mma3_pct"] == pytest.approx(97.6) and pts[0]["worst"] == 16.6 and pts[0]["direct"] == 71.3
+    assert pts[0]["worst_ci"] == pytest.approx([15.6, 17.6]) and pts[0]["worst_attack"] == "inverse-mlp"
+    table = frontier_table(pts)
+    assert table.index("sift λ = 100") < table.index("sift subspaces") < table.index("packaged")  # most private first
+    assert "| packaged | 17 % [16, 18] (inverse-mlp) | 71 % [69, 73] | 97.6 % |" in table
+    r = CliRunner().invoke(cli, ["frontier", str(a), str(b), "--label", "packaged", "--out", str(tmp_path / "f.png")])
+    assert r.exit_code == 0, r.output
+    assert table in r.output and Image.open(tmp_path / "f.png").size[0] > 500
+    with pytest.raises(NinjaError, match="2 labels for 1 results files"):
+        collect([a], ["x", "y"])
+    empty = tmp_path / "e.json"
+    empty.write_text(json.dumps(_bench_results()))
+    with pytest.raises(NinjaError, match="no row with both a worst case and MMA@3"):
+        collect([empty])

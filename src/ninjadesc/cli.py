@@ -477,6 +477,22 @@ def tables(files, check) -> None:
         raise SystemExit(1)
 
 
+@cli.command(epilog=example('ninjadesc frontier docs/results/cpu-sift-subspace.json docs/results/cpu-sift-psi5-mu1.json '
+                            '--label "packaged" --label "μ = 1" --out frontier.png'),
+             short_help='One worst-case frontier figure from several benches.')
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False, exists=True))
+@click.option("--label", "labels", multiple=True, help="name of each file's NinjaDesc rows, in order (repeatable)")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="the figure (PNG)")
+def frontier(files, labels, out) -> None:
+    """Every NinjaDesc and subspace row of several benches' results.json in one figure: the worst
+    case's gap closed (and the direct attack's) against MMA@3, % of raw; prints the points' table."""
+    from ninjadesc.report.frontier import collect, frontier_plot, frontier_table
+
+    pts = collect([Path(f) for f in files], list(labels))
+    frontier_plot(pts, Path(out))
+    click.echo(frontier_table(pts) + f"\nwrote {out}")
+
+
 @cli.command("hpatches-generate", epilog=example('ninjadesc hpatches-generate --sequences data/sequences --out hpatches/'), short_help='Write HPatches patch stacks from sequences.')
 @click.option("--sequences", required=True, type=click.Path(file_okay=False),
               help="HPatches-layout sequences (image folders with H_1_k homographies)")
