@@ -15,7 +15,10 @@ SPEC forms:
   subspace (:mod:`ninjadesc.features.subspace`). An attack lifts each photo's descriptors as
   matching does, recovers one descriptor per subspace with the attacker's real descriptors
   (``subspace.recover``, :mod:`ninjadesc.features.subspace_attacks`; prepared by
-  :meth:`Descriptor.prepare_recovery`) and inverts the recovered maps.
+  :meth:`Descriptor.prepare_recovery`) and inverts the recovered maps;
+- ``noise:SIGMA:SPEC`` SPEC (``raw:NAME``, a run folder or ``pretrained:NAME``) with Gaussian noise
+  of relative norm SIGMA on every descriptor, a pseudo-random function of the descriptor
+  (:mod:`ninjadesc.features.noise`): the information lever, for raw SIFT as for NinjaDesc.
 """
 
 from __future__ import annotations
@@ -62,11 +65,13 @@ class Descriptor:
     encoder: Any = None  # the encoder ``--precision`` chose (models.inference.build_encoder; None: eager fp32)
     database: list[torch.Tensor] | None = None  # subspace: the decoy sub-databases, built on first use
     recovery: Any = None  # subspace attacks: the attacker's real descriptors (subspace_attacks.AttackerDatabase)
+    noise: float = 0.0  # noise:SIGMA:…: the relative norm of the noise on every descriptor (0: none)
 
     @property
     def label(self) -> str:
         if self.kind == "run" and self.run is not None:
-            return f"ninjadesc:{self.run.name}"
+            name = f"ninjadesc:{self.run.name}"
+            return f"{name} + noise {self.noise:g}" if self.noise else name
         return self.spec
 
     @property
@@ -76,13 +81,21 @@ class Descriptor:
         return self.base is not None and self.kind != "subspace"
 
     def encode(self, base_desc: torch.Tensor) -> torch.Tensor:
+        """Base descriptors ``(N, 128)`` → the descriptors under test ``(N, D)`` (with ``noise``, the
+        noisy ones a client would send)."""
         if self.kind == "kponly":
             return constant_descriptor(base_desc.shape[-1]).expand_as(base_desc).clone()
         if self.encoder is not None:
-            return self.encoder(base_desc.to(self.encoder.device)).to(base_desc.device)
-        if self.ninjanet is not None:
-            return self.ninjanet.encode(base_desc)
-        return base_desc
+            out = self.encoder(base_desc.to(self.encoder.device)).to(base_desc.device)
+        elif self.ninjanet is not None:
+            out = self.ninjanet.encode(base_desc)
+        else:
+            out = base_desc
+        if self.noise:
+            from ninjadesc.features.noise import add_noise
+
+            out = add_noise(out, self.noise)
+        return out
 
     def describe_patches(self, patches: torch.Tensor) -> torch.Tensor:
         if self.base is None:
@@ -237,6 +250,8 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
     if spec == "mean-image":
         return Descriptor(spec, "mean-image")
     kind, _, rest = spec.partition(":")
+    if kind == "noise":
+        return _noisy(spec, rest, weights, device, precision)
     if kind == "raw" and rest:
         return Descriptor(spec, "raw", base=build_base(rest, weights, device))
     if kind == "subspace" and rest:
@@ -262,6 +277,25 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
         return Descriptor(spec, "run", base=base, ninjanet=net, run=path, encoder=enc)
     raise NinjaError(f"cannot understand descriptor {spec!r}: use raw:NAME, kponly:NAME, subspace:NAME, "
                      f"file:PATH.h5, mean-image, pretrained:NAME or a training run folder")
+
+
+def _noisy(spec: str, rest: str, weights, device, precision) -> Descriptor:
+    """``noise:SIGMA:SPEC``: SPEC resolved, with its descriptors' noise set."""
+    sigma, _, inner = rest.partition(":")
+    try:
+        value = float(sigma)
+    except ValueError:
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0) or not inner:
+        raise NinjaError(f"cannot understand descriptor {spec!r}: write noise:SIGMA:SPEC with SIGMA a positive "
+                         f"number (the noise's norm relative to the descriptor's, e.g. 0.5) and SPEC raw:NAME, a "
+                         f"run folder or pretrained:NAME")
+    d = resolve(inner, weights, device, precision)
+    if d.kind not in ("raw", "run") or d.noise:
+        raise NinjaError(f"noise:SIGMA:SPEC adds noise to descriptors a network computes: SPEC must be raw:NAME, a "
+                         f"run folder or pretrained:NAME, got {inner!r}")
+    d.spec, d.noise = spec, value
+    return d
 
 
 def features_for_image(d: Descriptor, name: str, img: torch.Tensor, cfg: Config,

@@ -1,0 +1,81 @@
+"""Noise on the sent descriptors (noise:SIGMA:SPEC): a pseudo-random function of each descriptor,
+checked against scipy's normal distribution and the cosine it implies, and used by every command."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from scipy import stats
+
+from ninjadesc.cli import cli
+from ninjadesc.evaluation.spec import resolve
+from ninjadesc.features.noise import add_noise, hashed_normal, row_hash
+from ninjadesc.utils import NinjaError
+
+
+def unit_rows(n: int, d: int = 128, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.nn.functional.normalize(torch.randn(n, d, generator=g), dim=1)
+
+
+def test_the_draws_are_standard_normal_and_independent_of_each_other():
+    z = hashed_normal(row_hash(unit_rows(3000).numpy()), 128)
+    assert stats.kstest(z.ravel(), "norm").pvalue > 0.01  # scipy's N(0, 1)
+    assert abs(z.mean()) < 0.01 and abs(z.std() - 1) < 0.01
+    c = np.corrcoef(z[:, :16].T)  # no two coordinates, and no two rows' draws, move together
+    assert np.abs(c[~np.eye(16, dtype=bool)]).max() < 0.1
+    assert abs(np.corrcoef(z[:-1].ravel(), z[1:].ravel())[0, 1]) < 0.02
+
+
+def test_noise_is_a_function_of_the_descriptor_alone():
+    x = unit_rows(500)
+    y = add_noise(x, 0.5)
+    perm = torch.randperm(500, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(add_noise(x[perm], 0.5), y[perm])  # batching and order do not matter
+    assert torch.equal(add_noise(x[:7], 0.5), y[:7])
+    assert not torch.equal(add_noise(x, 0.5, seed=1), y)
+    # two descriptors a hair apart (a matching keypoint in another photo) get independent noise
+    near = torch.nn.functional.normalize(x + 1e-4 * unit_rows(500, seed=2), dim=1)
+    z1, z2 = (torch.from_numpy(hashed_normal(row_hash(v.numpy()), 128)) for v in (near, x))
+    assert abs(float(torch.nn.functional.cosine_similarity(z1, z2).mean())) < 0.02
+
+
+@pytest.mark.parametrize("sigma", [0.25, 1.0])
+def test_the_noise_keeps_the_norm_and_costs_the_cosine_it_should(sigma):
+    x = unit_rows(4000)
+    y = add_noise(x, sigma)
+    assert torch.allclose(y.norm(dim=1), torch.ones(4000), atol=1e-5)
+    # x + σ·n/√D: ‖·‖² ≈ 1 + σ², so the cosine to x is about 1/√(1 + σ²)
+    assert float((x * y).sum(1).mean()) == pytest.approx(1 / np.sqrt(1 + sigma ** 2), abs=0.01)
+    z = torch.zeros(3, 128)
+    assert torch.equal(add_noise(z, sigma), z)  # padding stays padding
+    assert add_noise(x.half(), sigma).dtype == torch.float16
+
+
+def test_the_noisy_spec_wraps_raw_and_run_descriptors_and_refuses_the_rest():
+    d = resolve("noise:0.5:raw:sift")
+    assert d.kind == "raw" and d.noise == 0.5 and d.spec == "noise:0.5:raw:sift"
+    x = unit_rows(50)
+    assert torch.equal(d.encode(x), add_noise(x, 0.5))
+    for bad, why in (("noise:abc:raw:sift", "SIGMA a positive number"), ("noise:-1:raw:sift", "SIGMA a positive"),
+                     ("noise:0.5", "SIGMA a positive"), ("noise:0.5:mean-image", "must be raw:NAME"),
+                     ("noise:0.5:kponly:sift", "must be raw:NAME"), ("noise:0.5:noise:0.5:raw:sift", "must be raw")):
+        with pytest.raises(NinjaError, match=why):
+            resolve(bad)
+    with pytest.raises(NinjaError, match="positive number"):
+        add_noise(x, 0.0)
+
+
+def test_utility_of_noisy_sift_falls_with_the_noise(sequences, tmp_path):
+    out = tmp_path / "u"
+    r = CliRunner().invoke(cli, ["utility", "--sequences", str(sequences), "--descriptor", "raw:sift",
+                                 "--compare", "noise:0.3:raw:sift", "--compare", "noise:2:raw:sift",
+                                 "--preset", "tiny", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "metrics.json").read_text())
+    runs = [m] + m.get("compare", [])
+    mma = {x["descriptor"]: x["mma"]["3"] for x in runs}
+    assert set(mma) == {"raw:sift", "noise:0.3:raw:sift", "noise:2:raw:sift"}, mma
+    assert mma["raw:sift"] >= mma["noise:0.3:raw:sift"] > mma["noise:2:raw:sift"]
