@@ -112,3 +112,23 @@ def test_a_config_from_before_the_inverse_attack_converged_keeps_its_fixed_budge
         f"attack.inverse_mlp_max_steps is 0 there, {now.attack.inverse_mlp_max_steps} here")
     assert config_difference(old, now, ("attack",), ignore=("attack.inverse_mlp_max_steps",)) is None
     assert config_difference(old, now, ("images", "attack.inverse_mlp_steps")) is None
+    # given to a new command (--config), it gets its preset's cap: today's attack, not the old one
+    from ninjadesc.config import load_config
+
+    again = load_config(config_file=tmp_path / "old.yaml")
+    assert again.attack.inverse_mlp_max_steps == now.attack.inverse_mlp_max_steps
+    assert load_config(config_file=tmp_path / "old.yaml", overrides=["attack.inverse_mlp_max_steps=0"]
+                       ).attack.inverse_mlp_max_steps == 0
+
+
+def test_the_inverses_round_is_a_setting_of_the_lambda_cells_and_of_no_other_attack():
+    """Ψ starts from one round of the attack's regressor, so a λ cell is stale when
+    ``attack.inverse_mlp_steps`` changes; a direct attack cell ignores it and the cap."""
+    from ninjadesc.bench.cells import LAM_SECTIONS, attack_ignores
+    from ninjadesc.config import config_difference
+
+    now = get_preset("cpu")
+    longer = now.with_overrides(["attack.inverse_mlp_steps=3000", "attack.inverse_mlp_max_steps=9000"])
+    assert config_difference(longer, now, LAM_SECTIONS) == "attack.inverse_mlp_steps is 3000 there, 2000 here"
+    assert config_difference(longer, now, ("attack",), ignore=attack_ignores("direct")) is None
+    assert config_difference(longer, now, ("attack",), ignore=attack_ignores("inverse-mlp")) is not None

@@ -171,11 +171,13 @@ def test_the_learned_inverse_trains_until_its_validation_error_stops_falling():
     small = [(best[i - 1] - errs[i]) < INVERSE_CONVERGED_GAIN * best[i - 1] for i in range(1, len(errs))]
     runs = [small[i:i + INVERSE_PATIENCE] for i in range(len(small) - INVERSE_PATIENCE + 1)]
     first_stop = next((i for i, w in enumerate(runs) if all(w)), None)
-    if curve["converged"]:  # stopped at the first run of too-small gains
-        assert first_stop == len(small) - INVERSE_PATIENCE
-    else:  # or at the cap without one
-        assert curve["steps_run"] == 900 and first_stop is None
+    # on these data the gains fall below 1 % within the cap: it stops at the first run of small gains
+    assert curve["converged"] and curve["steps_run"] < 900
+    assert first_stop == len(small) - INVERSE_PATIENCE
     assert len(errs) > 1 and errs[-1] < errs[0]
+    # a cap of two rounds leaves no room for two small gains in a row: it stops at the cap, unconverged
+    _, capped = train_inverse_converged(ninja[tr], base[tr], ninja[va], base[va], 30, 60, seed=3)
+    assert capped["steps_run"] == 60 and not capped["converged"] and capped["val_error"] == errs[:2]
     with torch.no_grad():  # the weights kept are those of the best round
         assert float(inverse_error(mlp(ninja[va]), base[va])) == pytest.approx(min(errs), rel=1e-6)
     assert curve["best_step"] == curve["steps"][errs.index(min(errs))]
@@ -189,5 +191,7 @@ def test_the_learned_inverse_refuses_validation_photos_without_keypoints():
         train_inverse_converged(x, x, x[:0], x[:0], 5, 20, seed=0)
     bad = x.clone()
     bad[:, 0] = float("nan")
-    with pytest.raises(NinjaError, match="NaN or infinite"):
-        train_inverse_converged(bad, x, bad, x, 5, 5, seed=0)
+    with pytest.raises(NinjaError, match="after 5 steps: the descriptors under attack hold NaN"):
+        train_inverse_converged(bad, x, bad, x, 5, 500, seed=0)  # stops at the first round, not the cap
+    with pytest.raises(NinjaError, match="inverse_mlp_steps must be at least 1"):
+        train_inverse_converged(x, x, x, x, 0, 20, seed=0)

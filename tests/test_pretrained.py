@@ -182,6 +182,42 @@ def test_a_later_bench_of_the_packaged_model_goes_into_its_card(models, photo_se
     r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench", str(other)])
     assert r.exit_code == 2 and "benched other weights" in r.output
     assert pretrained.verify(folder)["later_benches"] == card["later_benches"]
+    # a results file that does not say which weights it benched: only when asked, and marked so
+    unsure = tmp_path / "unsure.json"
+    unsure.write_text(json.dumps({k: v for k, v in res.items() if k != "model_ninjanet_sha256"} | {"command": "b2"}))
+    r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench", str(unsure)])
+    assert r.exit_code == 2 and "does not record which weights" in r.output
+    r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench", str(unsure), "--allow-unchecked"])
+    assert r.exit_code == 0 and "did not record the weights" in r.output, r.output
+    assert pretrained.verify(folder)["later_benches"][-1]["weights_checked"] is False
+    # another λ than the model's; a bench without the attack behind the current worst case
+    r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench", str(_edited(tmp_path, res, headline_lambda=5.0))])
+    assert r.exit_code == 2 and "no row for the packaged model's λ = 1" in r.output
+    strong = json.loads(json.dumps(res))
+    strong["bases"]["sift"]["rows"]["lam_1"]["worst_case"] = {**row["worst_case"], "attack": "inverse-mlp"}
+    r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench",
+                                 str(_edited(tmp_path, strong, command="b3"))])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench",
+                                 str(_edited(tmp_path, res, command="b4", attacks=["direct"]))])
+    assert r.exit_code == 2 and "not inverse-mlp, which sets the card's current worst case" in r.output
+    assert pretrained.current_figures(pretrained.verify(folder))["worst_case"]["attack"] == "inverse-mlp"
+
+
+def _edited(tmp_path, res, **changes):
+    """A copy of a results.json with top-level ``changes``, written next to the test's files."""
+    f = tmp_path / f"edited_{len(list(tmp_path.glob('edited_*')))}.json"
+    f.write_text(json.dumps({**res, **changes}))
+    return f
+
+
+def test_the_card_counts_faces_over_the_photos_whose_original_shows_one():
+    from ninjadesc.pretrained import _figure_lines
+
+    f = {"faces": {"face_detect_rate": 0.5, "n_images": 11, "n_with_face": 10},
+         "faces_inverse": {"face_detect_rate": None, "n_images": 11, "n_with_face": 0}}
+    assert _figure_lines(f) == ["  faces found in 5 of 10 of its fresh attacker's reconstructions"]
+    assert _figure_lines({"faces_inverse": {"face_detect_rate": None, "n_images": 3}}) == []
 
 
 def test_the_audit_states_a_stronger_attack_only_where_one_was_measured():

@@ -817,7 +817,9 @@ def package(bench, base, name, out, fp16, fp16_tolerance, test_images, licence, 
               help="packaged model name (`ninjadesc info` lists them) or its folder")
 @click.option("--add-bench", type=click.Path(dir_okay=False, exists=True), default=None,
               help="results.json of `ninjadesc bench --model pretrained:NAME`: record its test figures in the card")
-def card(model, add_bench) -> None:
+@click.option("--allow-unchecked", is_flag=True,
+              help="accept a results.json from before benches recorded the NinjaNet's sha256 (marked in the card)")
+def card(model, add_bench, allow_unchecked) -> None:
     """Print a packaged model's card. With --add-bench, first record a later bench of the model (a
     stronger attack, another machine) beside the figures of the bench that packaged it; the card then
     reports the later one as the current figures. The model's files are checked and left as they are."""
@@ -825,7 +827,7 @@ def card(model, add_bench) -> None:
 
     folder = Path(model) if (Path(model) / CARD).is_file() else model_dir(model)
     if add_bench:
-        c = record(folder, Path(add_bench), shlex.join(["ninjadesc", *sys.argv[1:]]))
+        c = record(folder, Path(add_bench), shlex.join(["ninjadesc", *sys.argv[1:]]), allow_unchecked)
     else:
         c = verify(folder)
     click.echo(card_text(c))

@@ -539,9 +539,22 @@ def get_preset(name: str) -> Config:
 
 def load_config(preset: str | None = None, config_file: str | Path | None = None,
                 overrides: list[str] | None = None) -> Config:
-    """Resolve a config: a YAML file (if given) or a preset, then dotted overrides."""
+    """Resolve a config: a YAML file (if given) or a preset, then dotted overrides.
+
+    A file written before ``attack.inverse_mlp_max_steps`` existed loads with 0 (the fixed budget
+    it ran, so that old bench cells are recognised as such); given here, as the settings of a new
+    command, it gets its preset's cap instead, so that the learned inverse trains to convergence."""
     if config_file is not None:
         cfg = Config.load(config_file)
+        att = (yaml.safe_load(Path(config_file).read_text()) or {}).get("attack")
+        if isinstance(att, dict) and "inverse_mlp_steps" in att and "inverse_mlp_max_steps" not in att:
+            cap = (get_preset(cfg.preset) if cfg.preset in _PRESET_OVERRIDES else Config()).attack.inverse_mlp_max_steps
+            import logging
+
+            logging.getLogger("ninjadesc").warning(
+                "%s predates the converged learned inverse: attack.inverse_mlp_max_steps set to %d (its preset's); "
+                "--set attack.inverse_mlp_max_steps=0 runs the fixed budget it recorded", config_file, cap)
+            cfg = cfg.with_overrides({"attack.inverse_mlp_max_steps": cap})
     else:
         cfg = get_preset(preset or "cpu")
     if overrides:

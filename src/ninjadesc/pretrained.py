@@ -133,7 +133,8 @@ def card_text(card: dict[str, Any]) -> str:
     later = card.get("later_benches") or []
     for i, b in enumerate(later):
         latest = " (the latest: these figures supersede the ones above)" if i == len(later) - 1 else ""
-        lines.append(f"  later bench{latest}: {b.get('command', '')}")
+        unchecked = "" if b.get("weights_checked") else " (its results did not record the weights it benched)"
+        lines.append(f"  later bench{latest}{unchecked}: {b.get('command', '')}")
         lines += _figure_lines(b.get("figures") or {})
     for c in card.get("commands") or []:
         lines.append(f"  reproduce: {c}")
@@ -154,10 +155,12 @@ def _figure_lines(f: dict[str, Any]) -> list[str]:
                      + (f"; FPR95 {100 * f['fpr95']:.1f} %" if f.get("fpr95") is not None else ""))
     faces = [(what, f.get(key)) for key, what in (("faces", "its fresh attacker's"),
                                                   ("faces_inverse", "the learned inverse's")) if f.get(key)]
+    # the rate is over the photos whose original shows a face to the detector (n_with_face)
+    faces = [(what, x) for what, x in faces if x.get("face_detect_rate") is not None]
     if faces:
         lines.append("  faces found in " + ", ".join(
-            f"{round(x['face_detect_rate'] * x['n_images'])} of {x['n_images']} of {what}" for what, x in faces)
-            + " reconstructions")
+            f"{round(x['face_detect_rate'] * x.get('n_with_face', x['n_images']))} of "
+            f"{x.get('n_with_face', x['n_images'])} of {what}" for what, x in faces) + " reconstructions")
     return lines
 
 
@@ -316,12 +319,15 @@ def current_figures(card: dict[str, Any]) -> dict[str, Any]:
     return (later[-1].get("figures") if later else card.get("figures")) or {}
 
 
-def add_bench(folder: Path, results_file: Path, command: str | None = None) -> dict[str, Any]:
+def add_bench(folder: Path, results_file: Path, command: str | None = None,
+              allow_unchecked: bool = False) -> dict[str, Any]:
     """Record in packaged model ``folder``'s card the test figures of a later bench of that model
     (``results_file``: the ``results.json`` of ``ninjadesc bench --model pretrained:NAME``), after
     the packaging bench's, which stay (they describe the packaged attackers). A bench with the same
-    command replaces its earlier record. The model's files are verified first and stay as they are;
-    returns the new card."""
+    command replaces its earlier record. The bench must have run the attack behind the card's
+    current worst case (a weaker bench cannot replace a stronger one), and its NinjaNet's sha256
+    must match this model's (``allow_unchecked``: accept results from before benches recorded it).
+    The model's files are verified first and stay as they are; returns the new card."""
     folder = Path(folder)
     card = verify(folder)
     res = read_json(Path(results_file))
@@ -332,12 +338,20 @@ def add_bench(folder: Path, results_file: Path, command: str | None = None) -> d
     if card["base"] not in res.get("bases", {}):
         raise NinjaError(f"{results_file} has no base {card['base']!r} (it has {', '.join(res.get('bases', {}))})")
     sha = res.get("model_ninjanet_sha256")
+    if sha is None and not allow_unchecked:
+        raise NinjaError(f"{results_file} does not record which weights it benched (benches before the record "
+                         f"of the NinjaNet's sha256): rerun the bench (its cells are reused) or accept it unchecked")
     if sha is not None and sha != card["files"].get("ninjanet.safetensors"):
         raise NinjaError(f"{results_file} benched other weights under the name {want} (NinjaNet sha256 {sha[:12]}…, "
                          f"this model's {card['files'].get('ninjanet.safetensors', '?')[:12]}…): not this model's figures")
     lam = res.get("headline_lambda")
     if lam != card["lambda"] or f"lam_{lam:g}" not in res["bases"][card["base"]]["rows"]:
         raise NinjaError(f"{results_file} has no row for the packaged model's λ = {card['lambda']:g}")
+    strongest = (current_figures(card).get("worst_case") or {}).get("attack")
+    if strongest and strongest != "direct" and strongest not in (res.get("attacks") or []):
+        raise NinjaError(f"{results_file} ran the attacks {', '.join(res.get('attacks') or ['direct'])}, not "
+                         f"{strongest}, which sets the card's current worst case: bench with --attacks "
+                         f"direct,{strongest} so that the card never reports a weaker attack as the worst case")
     entry = {"command": res.get("command"), "environment": res.get("environment"),
              "weights_checked": sha is not None,  # benches before the check did not record the weights' sha256
              "figures": bench_figures(res, card["base"], lam)}

@@ -203,7 +203,7 @@ def environment() -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "platform": platform.platform(),
+        "platform": f"{platform.system()}-{platform.machine()}",  # no kernel release: it names the host build
     }
 
 

@@ -333,12 +333,12 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
             val_base, val_ninja = _database(descriptor, val_images, cfg, cache_dir, skip_bad, False)
             mlp, meta["inverse_mlp"] = train_inverse_converged(
                 db_ninja, db_base, val_ninja, val_base, cfg.attack.inverse_mlp_steps,
-                cfg.attack.inverse_mlp_max_steps, seed)
+                cfg.attack.inverse_mlp_max_steps, seed, dev)
             if d.is_main:  # so that new photos (faces) can be attacked the same way
                 save_weights(out / INVERSE_FILE, {"mlp": mlp},
                              {"in_dim": str(db_ninja.shape[1]), "out_dim": str(db_base.shape[1])})
             with torch.no_grad():
-                est = {"inverse-mlp": mlp(private)}
+                est = {"inverse-mlp": mlp(private.to(dev)).to(private.device)}
         meta["database_size"] = int(db_base.shape[0])
         meta["estimate_distance"] = {k: float((v - true_base).norm(dim=1).mean()) for k, v in est.items()}
         # how far NinjaDesc itself lies from the base (undefined for a NinjaDesc of another dimension)

@@ -10,6 +10,8 @@ defaults to ``dim``; a NinjaNet with a smaller output maps 128 → 64, say, and 
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -97,6 +99,9 @@ def train_inverse_converged(ninja: torch.Tensor, base: torch.Tensor, val_ninja: 
     if val_ninja.shape[0] == 0:
         raise NinjaError("the attacker's validation photos have no keypoints, so the learned inverse cannot "
                          "tell when it has converged; give --val-images photos with keypoints")
+    if round_steps < 1:
+        raise NinjaError(f"attack.inverse_mlp_steps must be at least 1 (the regressor's steps per round), "
+                         f"got {round_steps}")
     torch.manual_seed(seed)
     mlp = InverseMLP(ninja.shape[1], out_dim=base.shape[1]).to(device)
     opt = torch.optim.Adam(mlp.parameters(), lr=INVERSE_LR)
@@ -108,6 +113,8 @@ def train_inverse_converged(ninja: torch.Tensor, base: torch.Tensor, val_ninja: 
             err = float(inverse_error(mlp(val_ninja.to(device)), val_base.to(device)))
         steps.append((r + 1) * round_steps)
         errors.append(err)
+        if not math.isfinite(err):  # no later round can recover from it: stop now, not at the cap
+            break
         flat = flat + 1 if r and (best - err) < INVERSE_CONVERGED_GAIN * best else 0
         if err < best:
             best, best_state = err, {k: v.detach().clone() for k, v in mlp.state_dict().items()}

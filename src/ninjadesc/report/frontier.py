@@ -51,7 +51,8 @@ def frontier_points(results: dict[str, Any], label: str | None = None) -> list[d
 
 def collect(files: list[Path], labels: list[str] | None = None) -> list[dict[str, Any]]:
     """The points of several results files, in order; ``labels`` name each file's NinjaDesc rows.
-    A subspace row met in more than one file is kept once (its first)."""
+    A subspace row met in more than one file with the same figures (one bench's cells reused by
+    another) is kept once."""
     labels = list(labels or [])
     if len(labels) > len(files):
         raise NinjaError(f"{len(labels)} labels for {len(files)} results files: give at most one label per file")
@@ -62,9 +63,10 @@ def collect(files: list[Path], labels: list[str] | None = None) -> list[dict[str
             raise NinjaError(f"{f} is not a bench's results.json (no 'bases')")
         for p in frontier_points(res, labels[i] if i < len(labels) else None):
             if p["kind"] == "subspace":
-                if p["label"] in seen:
+                key = (p["label"], p["worst"], p["mma3_pct"])
+                if key in seen:
                     continue
-                seen.add(p["label"])
+                seen.add(key)
             pts.append({**p, "source": str(f)})
     if not pts:
         raise NinjaError("no row with both a worst case and MMA@3 in these results files: bench with --attacks "
@@ -91,7 +93,7 @@ def frontier_plot(pts: list[dict[str, Any]], path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     xs = [p["mma3_pct"] for p in pts]
     lo_x = min(min(xs) - 1.0, GOAL_MMA - 1.0)
-    ax.fill_between([GOAL_MMA, 100.5], GOAL_GAP, 100, color="C2", alpha=0.12, lw=0,
+    ax.fill_between([GOAL_MMA, max(100.5, max(xs) + 0.5)], GOAL_GAP, 100, color="C2", alpha=0.12, lw=0,
                     label=f"goal: ≥ {GOAL_GAP:.0f} % at ≥ {GOAL_MMA:.0f} % of raw")
     for i, p in enumerate(pts):
         color = "C7" if p["kind"] == "subspace" else f"C{i % 7}"
@@ -109,7 +111,7 @@ def frontier_plot(pts: list[dict[str, Any]], path: Path) -> Path:
     ax.axhline(100, color="k", lw=0.8, ls="--")
     ax.text(lo_x + 0.1, 1.5, "raw base descriptor", fontsize=7)
     ax.text(lo_x + 0.1, 101.5, "the floor (no descriptor)", fontsize=7)
-    ax.set_xlim(lo_x, 100.5)
+    ax.set_xlim(lo_x, max(100.5, max(xs) + 0.5))
     ax.set_ylim(-5, 110)
     ax.set_xlabel("utility: whole-image MMA@3, % of raw")
     ax.set_ylabel("privacy: gap closed, % (95 % CI)")
