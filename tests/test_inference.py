@@ -279,6 +279,9 @@ def test_speed_sections_write_the_results_contract(tmp_path):
     # ones (the decision's own figures: the rows are timed again, and under load may order otherwise)
     assert all(r["emulated"] == (info["bf16_emulated"] and "bf16" in r["path"]) for r in saved["encode"])
     assert info["bf16_emulated"] == (info["probe_per_s"]["mm_bf16"] < info["probe_per_s"]["mm_fp32"])
+    # an emulated row is not timed again: its rate is the probe's; every other row was timed itself
+    assert all(r["per_s"] == info["probe_per_s"][r["path"]] for r in saved["encode"] if r["emulated"])
+    assert all(r["path"] in info["probe_per_s"] for r in saved["encode"] if r["path"] != "auto")
     assert {(r["n"], r["precision"]) for r in saved["match"]} == {(200, "fp32"), (200, "bf16")}
     assert saved["convert"]["fp32"]["descriptors"] == 1200
     assert ("bf16" in saved["convert"]) == (not info["bf16_emulated"])
