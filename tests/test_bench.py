@@ -597,6 +597,41 @@ def test_bench_subspace_baseline_rows(photo_sets, sequences, tmp_path):
     assert not (tmp_path / "d" / "sift").exists()  # refused before the first cell
 
 
+def test_bench_noise_baseline_rows(photo_sets, sequences, tmp_path):
+    """--baselines noise: rows noise_0.1 / noise_0.25, matched and attacked on the noisy descriptors
+    (a fresh attacker and raw's attacker), their worst case over the two, in the table and figure."""
+    from ninjadesc.report.tables import results_table
+
+    out = tmp_path / "b"
+    args = ["bench", "--train-images", str(photo_sets["train"]), "--val-images", str(photo_sets["val"]),
+            "--test-images", str(photo_sets["test"]), "--sequences", str(sequences), "--lams", "1.0",
+            "--preset", "tiny", "--set", "joint_stage.lam=1.0", "--baselines", "noise", "--out", str(out)]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "results.json").read_text())
+    rows, floor = res["bases"]["sift"]["rows"], res["bases"]["sift"]["floor_ssim"]
+    raw0 = json.loads((out / "sift" / "raw" / "attack" / "metrics.json").read_text())["per_image"]["ssim"]
+    for sigma in (0.1, 0.25):
+        row, folder = rows[f"noise_{sigma:g}"], out / "sift" / f"noise_{sigma:g}"
+        util = json.loads((folder / "utility" / "metrics.json").read_text())
+        assert util["descriptor"] == f"noise:{sigma:g}:raw:sift" and row["mma@3"] == util["mma"]["3"]
+        assert row["noise_sigma"] == sigma
+        measured = {n: json.loads((folder / f / "metrics.json").read_text())
+                    for n, f in (("direct", "attack"), ("transfer", "attack_transfer"))}
+        assert measured["direct"]["descriptor"] == f"noise:{sigma:g}:raw:sift" and measured["direct"]["mode"] == "direct"
+        assert measured["transfer"]["raw_attacker"] == str(out / "sift" / "raw" / "attack")
+        assert set(row["attacks"]) == {"direct", "transfer"}
+        worst = max(measured, key=lambda n: measured[n]["ssim"])
+        assert row["worst_case"]["attack"] == worst
+        want = 100 * (np.mean(raw0) - np.mean(measured[worst]["per_image"]["ssim"])) / (np.mean(raw0) - floor)
+        assert row["worst_case"]["gap_closed"] == pytest.approx(want)
+    table = results_table(res)
+    assert "| SIFT + noise (σ = 0.1) |" in table and "| SIFT + noise (σ = 0.25) |" in table
+    assert "noise at σ = 0.25" in table and "Noise rows send every SIFT descriptor" in table
+    assert "sift + noise, σ = 0.25" in (out / "report.md").read_text()
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0 and "nothing recomputed" in r.output
+
 def test_bench_a_trained_model_without_training(photo_sets, sequences, tmp_path):
     """--model pretrained:sift: the packaged NinjaNet is its λ's row beside raw and the floor; nothing is
     trained, a rerun reuses every cell, and the row's cells are redone for another NinjaNet."""

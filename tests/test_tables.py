@@ -65,6 +65,22 @@ def _bench_results(model=None, lam_rows=(), sub_rows=()):
     return {"model": model, "bases": {"sift": {"rows": rows}}}
 
 
+def test_the_frontier_draws_the_noise_baseline_as_its_own_points(tmp_path):
+    import json
+
+    from ninjadesc.report.frontier import collect, frontier_plot
+
+    res = _bench_results(None, [(10.0, 97.6, 16.6, 71.3)])
+    res["bases"]["sift"]["rows"]["noise_0.25"] = {"noise_sigma": 0.25, "mma@3_change_pct": -4.0, "gap_closed_pct": 40.0,
+                                                  "worst_case": {"attack": "direct", "gap_closed": 38.0, "ci": [35, 41]}}
+    f = tmp_path / "r.json"
+    f.write_text(json.dumps(res))
+    pts = collect([f, f])  # the same bench twice: its baseline rows once, its NinjaDesc rows each time
+    assert [(p["label"], p["kind"]) for p in pts] == [("sift λ = 10", "ninjadesc"), ("sift + noise σ = 0.25", "noise"),
+                                                      ("sift λ = 10", "ninjadesc")]
+    assert frontier_plot(pts, tmp_path / "f.png").stat().st_size > 10_000
+
+
 def test_the_frontier_puts_every_benchs_rows_in_one_figure_once(tmp_path):
     import json
 

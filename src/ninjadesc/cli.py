@@ -580,9 +580,11 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
 @click.option("--faces", "faces_dir", default=None, type=click.Path(file_okay=False),
               help="face photos: every row's attacker scored on them, with face-detection rates and faces.png")
 @click.option("--baselines", default="",
-              help="other privacy-preserving descriptors as rows: subspace (the base lifted to affine subspaces of "
-                   "dimension 2 and 4, Dusmanu et al.; decoys from subspace.database, default the --val-images "
-                   "folder; attacked by recovering a descriptor per subspace)")
+              help="other privacy-preserving descriptors as rows, comma-separated: subspace (the base lifted to "
+                   "affine subspaces of dimension 2 and 4, Dusmanu et al.; decoys from subspace.database, default the "
+                   "--val-images folder; attacked by recovering a descriptor per subspace), noise (the base with "
+                   "Gaussian noise of relative norm 0.1 and 0.25 on every descriptor; attacked by a fresh attacker on "
+                   "the noisy descriptors and by raw's attacker)")
 @click.option("--jobs", default=1, show_default=True, type=click.IntRange(min=1),
               help="cells computed side by side in this many processes, the CPU cores shared out between them "
                    "(runtime.threads each, when set); on a 2-core CPU 2 finishes sooner than 1")

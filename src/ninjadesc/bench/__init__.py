@@ -29,6 +29,12 @@ config's attacker seed, against raw's attacker of that seed: :func:`.summary.mat
     OUT/<base>/subspace_m<m>/attack/             a fresh attacker on the descriptors recovered by subspace.recover
     OUT/<base>/subspace_m<m>/attack_<recovery>/  the same through each other recovery (the row's matrix)
 
+``--baselines noise`` adds the base with Gaussian noise on every descriptor (σ = 0.1, 0.25)::
+
+    OUT/<base>/noise_<σ>/utility/           MMA etc. of noise:σ:raw:<base>
+    OUT/<base>/noise_<σ>/attack/            a fresh attacker trained on the noisy descriptors
+    OUT/<base>/noise_<σ>/attack_transfer/   raw's attacker on them (the row's matrix)
+
 ``--model RUN`` (a run folder or ``pretrained:NAME``) benches a NinjaDesc trained before instead of
 training one: its λ (from its config) is the one λ row, ``OUT/<base>/lam_<λ>/`` holds that row's cells
 and ``model.json`` (the model and its weights' SHA-256; a folder of another NinjaNet's cells is moved

@@ -62,7 +62,12 @@ ATTACKS: dict[str, dict[str, Any]] = {
 # recovery (``subspace.recover``) gets back; ``attack_<recovery>/``, the same through each other
 # recovery; ``attack_transfer/``, raw's attacker on the recovered descriptors. The worst case is over them.
 SUBSPACE_DIMS = (2, 4)
-BASELINES = ("subspace",)
+# The noise baseline (``bench --baselines noise``): the base with Gaussian noise of these relative
+# norms on every descriptor (``noise:SIGMA:raw:NAME``, :mod:`ninjadesc.features.noise`), rows
+# ``noise_<σ>``: information removed, which no inverse restores. Its attacks: ``attack/``, a fresh
+# attacker trained on the noisy descriptors; ``attack_transfer/``, raw's attacker on them.
+NOISE_SIGMAS = (0.1, 0.25)
+BASELINES = ("subspace", "noise")
 
 # ``bench --model SPEC``: a trained NinjaDesc (a run folder or pretrained:NAME) benched as its λ's row
 # instead of training one; the row's folder records which model its cells measured
@@ -71,6 +76,10 @@ MODEL_FILE = "model.json"
 
 def subspace_row(m: int) -> str:
     return f"subspace_m{m}"
+
+
+def noise_row(sigma: float) -> str:
+    return f"noise_{sigma:g}"
 
 
 def lam_name(lam: float) -> str:
@@ -269,6 +278,22 @@ class Cells:
         """The subspace baseline's dimensions (none without ``--baselines subspace``)."""
         return list(SUBSPACE_DIMS) if "subspace" in self.baselines else []
 
+    def noise_sigmas(self) -> list[float]:
+        """The noise baseline's noise levels (none without ``--baselines noise``)."""
+        return list(NOISE_SIGMAS) if "noise" in self.baselines else []
+
+    def noise_attack(self, base: str, sigma: float, name: str | None = None) -> None:
+        """A noise row's attack: ``attack/`` (None: a fresh attacker on the noisy descriptors) or
+        ``attack_transfer/`` (raw's attacker on them)."""
+        folder = self.out / base / noise_row(sigma) / ("attack" if name is None else f"attack_{name}")
+        transfer = name == "transfer"
+        self.attack(f"noise:{sigma:g}:raw:{base}", self.weights.get(base), folder, self.floor_of(base),
+                    name="transfer" if transfer else "direct", raw_attack=self.raw_direct(base) if transfer else None)
+
+    def noise_utility(self, base: str, sigma: float) -> None:
+        self.utility(f"noise:{sigma:g}:raw:{base}", self.weights.get(base),
+                     self.out / base / noise_row(sigma) / "utility")
+
     def subspace_attacks(self) -> dict[str, str | None]:
         """The subspace rows' attacks besides ``attack/``, ``{name: recovery}``: a fresh attacker
         through each other recovery, and ``transfer`` (raw's attacker, the config's recovery)."""
@@ -331,6 +356,10 @@ class Cells:
             self.subspace_attack(base, *args)
         elif kind == "subspace-utility":
             self.subspace_utility(base, *args)
+        elif kind == "noise-attack":
+            self.noise_attack(base, *args)
+        elif kind == "noise-utility":
+            self.noise_utility(base, *args)
         else:
             raise NinjaError(f"unknown bench cell kind {kind!r}")
 

@@ -6,7 +6,7 @@ import copy
 import logging
 from typing import TYPE_CHECKING
 
-from ninjadesc.bench.cells import attack_folder, lam_name, subspace_row
+from ninjadesc.bench.cells import attack_folder, lam_name, noise_row, subspace_row
 from ninjadesc.jobs import Task, check_plan
 from ninjadesc.utils import NinjaError
 
@@ -68,6 +68,13 @@ def plan(b: Cells) -> list[Task]:
             tasks.append(Task(f"{row}/attack", "cell", ("subspace-attack", base, m, None), floor, 3))
             tasks += [Task(f"{row}/attack_{n}", "cell", ("subspace-attack", base, m, n), floor + (raw_direct,), 5)
                       for n in b.subspace_attacks()]
+        # the noise baseline: utility, a fresh attacker and raw's attacker on each noise level
+        for sigma in b.noise_sigmas():
+            row = key(noise_row(sigma))
+            tasks.append(Task(f"{row}/utility", "cell", ("noise-utility", base, sigma), priority=4))
+            tasks.append(Task(f"{row}/attack", "cell", ("noise-attack", base, sigma, None), floor, 3))
+            tasks.append(Task(f"{row}/attack_transfer", "cell", ("noise-attack", base, sigma, "transfer"),
+                              floor + (raw_direct,), 5))
         for scene in b.sfm_scenes:
             kinds = ("sfm", "localize") if (scene / "gt_cameras").is_dir() else ("sfm",)
             for row, after in (("raw", ()), *((lam_name(lam), trained[lam]) for lam in b.lams)):

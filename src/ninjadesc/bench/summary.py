@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ninjadesc.bench.cells import MODEL_FILE, attack_folder, lam_name, record_floor, subspace_row
+from ninjadesc.bench.cells import MODEL_FILE, attack_folder, lam_name, noise_row, record_floor, subspace_row
 from ninjadesc.evaluation.attack import load_attack
 from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean, worst_case_privacy
 from ninjadesc.utils import NinjaError, environment, read_json
@@ -93,6 +93,13 @@ def collect(b: Cells) -> dict[str, Any]:
                       "matrix": {n: photos.load(folder / f"attack_{n}") for n in b.subspace_attacks()}}
         if sub:
             per_base[base]["subspace"] = sub
+        noisy = {}
+        for sigma in b.noise_sigmas():
+            folder = root / noise_row(sigma)
+            noisy[sigma] = {"attack": direct(folder, [s0]), "utility": read_json(folder / "utility" / "metrics.json"),
+                            "matrix": {"transfer": photos.load(folder / "attack_transfer")}}
+        if noisy:
+            per_base[base]["noise"] = noisy
         if b.sfm_scenes:
             sfm: dict[str, Any] = {}
             for scene in b.sfm_scenes:
@@ -287,9 +294,14 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                                      "recovered_cosine": r["attack"][0].get("recovered_cosine"), **att,
                                      **utility_row(r["utility"], raw_u),
                                      **matrix_row(r["attack"][0], r["matrix"], raw0, floors0, seed)}
+        for sigma, r in (b.get("noise") or {}).items():
+            # the baseline: a fresh attacker on the noisy descriptors, and raw's attacker on them
+            rows[noise_row(sigma)] = {"noise_sigma": sigma, **attack_row(r["attack"]), **utility_row(r["utility"], raw_u),
+                                      **matrix_row(r["attack"][0], r["matrix"], raw0, floors0, seed)}
         raw_ssim, floor = rows["raw"]["ssim"], b["floor_ssim"]
         floors = [rows["kponly"]["ssim_per_image"], rows["mean-image"]["ssim_per_image"]]
-        for key in [lam_name(lam) for lam in b["lams"]] + [subspace_row(m) for m in b.get("subspace") or {}]:
+        for key in ([lam_name(lam) for lam in b["lams"]] + [subspace_row(m) for m in b.get("subspace") or {}]
+                    + [noise_row(sg) for sg in b.get("noise") or {}]):
             r = rows[key]
             gap = raw_ssim - floor
             r["gap_closed_pct"] = 100.0 * (raw_ssim - r["ssim"]) / gap if gap > 0 else None
@@ -316,6 +328,7 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
             walls += [m.get("wall_s") or 0 for sc in b["sfm"].values() for r in sc.values() for m in r.values()]
         # the subspace baseline's utility (its attacks are counted with every row's above)
         walls += [(r["utility"] or {}).get("seconds", 0) for r in (b.get("subspace") or {}).values()]
+        walls += [(r["utility"] or {}).get("seconds", 0) for r in (b.get("noise") or {}).values()]
         total += sum(walls)
         out["bases"][base] = {"rows": rows, "floor_ssim": floor, "floor_from": "kponly" if rows["kponly"]["ssim"] >=
                               rows["mean-image"]["ssim"] else "mean-image", "compute_s": sum(walls),

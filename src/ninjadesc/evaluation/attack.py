@@ -292,9 +292,11 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         pred = predict(phi, te, budget.batch, dev, amp_dtype(cfg.runtime.amp, dev))
         columns = [(descriptor.label, pred)]
     elif mode == "transfer":
-        if descriptor.kind not in ("subspace", "run") or descriptor.base is None:
+        in_base_space = descriptor.kind in ("subspace", "run") or (descriptor.kind == "raw" and descriptor.noise)
+        if not in_base_space or descriptor.base is None:
             raise NinjaError(f"--mode transfer feeds descriptors in a base's space to its raw attacker: a lifted "
-                             f"descriptor (subspace:NAME) or a run; got {descriptor.spec}")
+                             f"descriptor (subspace:NAME), a run or a noisy base (noise:SIGMA:raw:NAME); got "
+                             f"{descriptor.spec}")
         raw = Descriptor(f"raw:{descriptor.base.name}", "raw", base=descriptor.base)
         phi_raw = raw_attacker(cfg, raw, budget, train_images, val_images, out, d, seed, resume, cache_dir, skip_bad,
                                raw_attack)

@@ -27,9 +27,11 @@ def _ci(v: list[float] | None, fmt: str = "{:.3f}") -> str:
 
 
 def _lam_keys(rows: dict[str, Any]) -> list[str]:
-    """A base's λ rows (``lam_<λ>``), by λ, then its subspace baseline's (``subspace_m<m>``), by m."""
+    """A base's λ rows (``lam_<λ>``), by λ, then its subspace baseline's (``subspace_m<m>``), by m,
+    then its noise baseline's (``noise_<σ>``), by σ."""
     lams = sorted((k for k in rows if k.startswith("lam_")), key=lambda k: rows[k]["lambda"])
-    return lams + sorted((k for k in rows if k.startswith("subspace_m")), key=lambda k: rows[k]["subspace_dim"])
+    return (lams + sorted((k for k in rows if k.startswith("subspace_m")), key=lambda k: rows[k]["subspace_dim"])
+            + sorted((k for k in rows if k.startswith("noise_")), key=lambda k: rows[k]["noise_sigma"]))
 
 
 def _label(base: str, key: str, x: dict[str, Any]) -> str:
@@ -38,6 +40,8 @@ def _label(base: str, key: str, x: dict[str, Any]) -> str:
         return f"raw {base}"
     if key.startswith("subspace_m"):
         return f"{base} lifted to subspaces, m = {x['subspace_dim']}"
+    if key.startswith("noise_"):
+        return f"{base} + noise, σ = {x['noise_sigma']:g}"
     if key in ("kponly", "mean-image"):
         return {"kponly": "keypoints only", "mean-image": "mean image"}[key]
     return f"NinjaDesc λ={x['lambda']:g}"
@@ -104,7 +108,7 @@ def privacy_table(results: dict[str, Any]) -> list[list[str]]:
             x = r[k]
             label = _label(base, k, x)
             gap = (f"{_f(x.get('gap_closed_pct'), '{:.0f}')} % {_ci(x.get('gap_closed_ci_pct'), '{:.0f}')}"
-                   if k.startswith(("lam_", "subspace_m")) else "")
+                   if k.startswith(("lam_", "subspace_m", "noise_")) else "")
             seeds = "–" if k == "mean-image" else str(len(x.get("seeds") or []))
             per_train = [", ".join(f"{s}: {v:.3f}" for s, v in zip(x["train_seeds"], x["ssim_per_train_seed"]))
                          if x.get("train_seeds") else "–"] if several else []
@@ -246,6 +250,14 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
             ax.plot(xs, [p[1]["ssim"] for p in pts], "--", ms=4, color=color, alpha=0.6, label=f"{base}, direct")
         for (name, _, _), x, (y, _) in zip(pts, xs, main):
             ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7, color=color)
+        noisy = [x for k, x in r.items() if k.startswith("noise_") and x.get("mma@3_change_pct") is not None]
+        if noisy:  # the noise baseline: its own points
+            nx = [100.0 + x["mma@3_change_pct"] for x in noisy]
+            _errorbar(ax, nx, [_privacy_points(x, matrix) for x in noisy], fmt="^", ms=5, color=color, mfc="white",
+                      capsize=2, label=f"{base} + noise")
+            for x, xx in zip(noisy, nx):
+                ax.annotate(f"σ={x['noise_sigma']:g}", (xx, _privacy_points(x, matrix)[0]), textcoords="offset points",
+                            xytext=(4, -9), fontsize=7, color=color)
         subs = [x for k, x in r.items() if k.startswith("subspace_m") and x.get("mma@3_change_pct") is not None]
         if subs:  # the baseline: its own points, not on NinjaDesc's λ line
             sx = [100.0 + x["mma@3_change_pct"] for x in subs]

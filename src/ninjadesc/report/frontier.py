@@ -24,25 +24,27 @@ GOAL_GAP, GOAL_MMA = 60.0, 95.0
 
 
 def frontier_points(results: dict[str, Any], label: str | None = None) -> list[dict[str, Any]]:
-    """One point per NinjaDesc λ row and subspace row of a bench's results: ``{label, kind
-    ('ninjadesc' | 'subspace'), mma3_pct (MMA@3, % of raw), worst (gap closed %, worst case),
+    """One point per NinjaDesc λ row and baseline row of a bench's results: ``{label, kind
+    ('ninjadesc' | 'subspace' | 'noise'), mma3_pct (MMA@3, % of raw), worst (gap closed %, worst case),
     worst_ci, worst_attack, direct (gap closed %, direct attack), direct_ci}``; rows without
     utility or a worst case are left out. ``label`` names the bench's NinjaDesc rows (default: the
     benched model, or base and λ)."""
     pts = []
     for base, b in results["bases"].items():
         for key, x in b["rows"].items():
-            sub = key.startswith("subspace_m")
-            if not (key.startswith("lam_") or sub) or x.get("mma@3_change_pct") is None or not x.get("worst_case"):
+            sub, noisy = key.startswith("subspace_m"), key.startswith("noise_")
+            if not (key.startswith("lam_") or sub or noisy) or x.get("mma@3_change_pct") is None or not x.get("worst_case"):
                 continue
             if sub:
                 name = f"{base} subspaces m = {x['subspace_dim']}"
+            elif noisy:
+                name = f"{base} + noise σ = {x['noise_sigma']:g}"
             elif results.get("model"):
                 name = label or f"{results['model']} (λ = {x['lambda']:g})"
             else:
                 name = f"{label or base} λ = {x['lambda']:g}"
             wc = x["worst_case"]
-            pts.append({"label": name, "kind": "subspace" if sub else "ninjadesc",
+            pts.append({"label": name, "kind": "subspace" if sub else "noise" if noisy else "ninjadesc",
                         "mma3_pct": 100.0 + x["mma@3_change_pct"], "worst": wc["gap_closed"], "worst_ci": wc.get("ci"),
                         "worst_attack": wc.get("attack"), "direct": x.get("gap_closed_pct"),
                         "direct_ci": x.get("gap_closed_ci_pct")})
@@ -62,7 +64,7 @@ def collect(files: list[Path], labels: list[str] | None = None) -> list[dict[str
         if "bases" not in res:
             raise NinjaError(f"{f} is not a bench's results.json (no 'bases')")
         for p in frontier_points(res, labels[i] if i < len(labels) else None):
-            if p["kind"] == "subspace":
+            if p["kind"] != "ninjadesc":  # a baseline row
                 key = (p["label"], p["worst"], p["mma3_pct"])
                 if key in seen:
                     continue
@@ -96,17 +98,17 @@ def frontier_plot(pts: list[dict[str, Any]], path: Path) -> Path:
     ax.fill_between([GOAL_MMA, max(100.5, max(xs) + 0.5)], GOAL_GAP, 100, color="C2", alpha=0.12, lw=0,
                     label=f"goal: ≥ {GOAL_GAP:.0f} % at ≥ {GOAL_MMA:.0f} % of raw")
     for i, p in enumerate(pts):
-        color = "C7" if p["kind"] == "subspace" else f"C{i % 7}"
-        marker = "s" if p["kind"] == "subspace" else "o"
+        color = {"subspace": "C7", "noise": "C8"}.get(p["kind"], f"C{i % 7}")
+        marker = {"subspace": "s", "noise": "^"}.get(p["kind"], "o")
         if p["direct"] is not None:
             ax.plot([p["mma3_pct"]] * 2, [p["direct"], p["worst"]], color=color, lw=0.8, alpha=0.5)
             ax.plot(p["mma3_pct"], p["direct"], marker, mfc="white", color=color, ms=5)
         c = p["worst_ci"] or [p["worst"], p["worst"]]
         ax.errorbar([p["mma3_pct"]], [p["worst"]], yerr=[[p["worst"] - c[0]], [c[1] - p["worst"]]], fmt=marker,
                     color=color, ms=6, capsize=2, label=p["label"])
-        if p["kind"] == "subspace":  # the baseline's points share a colour: name each by its m
-            ax.annotate(p["label"].rsplit("subspaces ", 1)[-1], (p["mma3_pct"], p["worst"]), textcoords="offset points",
-                        xytext=(5, -3), fontsize=6, color=color)
+        if p["kind"] != "ninjadesc":  # a baseline's points share a colour: name each by its m or σ
+            ax.annotate(p["label"].split("subspaces ")[-1].split("noise ")[-1], (p["mma3_pct"], p["worst"]),
+                        textcoords="offset points", xytext=(5, -3), fontsize=6, color=color)
     ax.axhline(0, color="k", lw=0.8, ls=":")
     ax.axhline(100, color="k", lw=0.8, ls="--")
     ax.text(lo_x + 0.1, 1.5, "raw base descriptor", fontsize=7)

@@ -54,7 +54,7 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
     name = base.upper() if base == "sift" else base
     worst_attack = f" ({wc['attack']})" if wc.get("attack") else ""
     raw_mma = raw.get("mma@3")
-    subs = sorted((rows[k] for k in rows if k.startswith("subspace_m")), key=lambda x: x["subspace_dim"])
+    subs = baseline_rows(rows)
     lines = [f"| descriptor | attacker SSIM ↓ | gap closed, direct attack | gap closed, {worst_name} | "
              "MMA@3, % of raw | FPR95 % |", "|---|---|---|---|---|---|",
              f"| raw {name} | {raw['ssim']:.3f}{_ci(raw.get('ssim_ci'), '{:.3f}')} | 0 % | 0 % | 100 %"
@@ -88,7 +88,10 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
             + (" Subspace rows match with the subspace-to-subspace distance; their attacker first recovers one "
                "descriptor per subspace (the nearest real descriptor, or the densest projection of several), and "
                "their worst case is over a fresh attacker after each recovery and raw's attacker on the recovered "
-               "descriptors." if subs else ""))
+               "descriptors." if any("subspace_dim" in x for x in subs) else "")
+            + (f" Noise rows send every {name} descriptor with Gaussian noise of norm σ relative to its own; their "
+               "worst case is over a fresh attacker trained on the noisy descriptors and raw's attacker on them."
+               if any("noise_sigma" in x for x in subs) else ""))
     if subs:
         note += "\n\n" + " ".join(_against_baseline(ninja, x) for x in subs) + "\n"
     return "\n".join(lines) + "\n\n" + note + "\n"
@@ -108,32 +111,47 @@ def _regressor_note(row: dict[str, Any]) -> str:
 MATCHED_MMA = 1.0
 
 
+def baseline_rows(rows: dict[str, Any]) -> list[dict[str, Any]]:
+    """A base's baseline rows: the subspace rows by m, then the noise rows by σ."""
+    subs = sorted((rows[k] for k in rows if k.startswith("subspace_m")), key=lambda x: x["subspace_dim"])
+    return subs + sorted((rows[k] for k in rows if k.startswith("noise_")), key=lambda x: x["noise_sigma"])
+
+
+def _who(x: dict[str, Any]) -> tuple[str, bool]:
+    """A baseline row in a sentence, and whether it takes a plural verb."""
+    if "subspace_dim" in x:
+        return f"the m = {x['subspace_dim']} subspaces", True
+    return f"noise at σ = {x['noise_sigma']:g}", False
+
+
 def _against_baseline(ninja: dict[str, Any], x: dict[str, Any]) -> str:
-    """Which of NinjaDesc and one subspace row is ahead, on worst-case privacy and MMA@3 (% of raw).
+    """Which of NinjaDesc and one baseline row is ahead, on worst-case privacy and MMA@3 (% of raw).
     Within :data:`MATCHED_MMA` points of MMA@3 the utility counts as matched and the worst case
     decides (a tie where the intervals overlap); otherwise one is ahead only where it is at least as
     good on both axes, else the two trade one for the other."""
     wn, wx = (ninja.get("worst_case") or {}).get("gap_closed"), (x.get("worst_case") or {}).get("gap_closed")
     un, ux = _share(ninja), _share(x)
-    m = x["subspace_dim"]
+    who, plural = _who(x)
+    Who = who[0].upper() + who[1:]
+    hide, lack, are = ("hide", "lack", "are") if plural else ("hides", "lacks", "is")
     if None in (wn, wx, un, ux):
-        return f"The m = {m} subspaces lack a worst case or an MMA@3 to compare."
+        return f"{Who} {lack} a worst case or an MMA@3 to compare."
     cn, cx = (ninja.get("worst_case") or {}).get("ci"), (x.get("worst_case") or {}).get("ci")
     figures = (f"{wn:.0f} %{_ci(cn, '{:.0f}')} against {wx:.0f} %{_ci(cx, '{:.0f}')} of the gap closed in the "
                f"worst case, at {un:.1f} % against {ux:.1f} % of raw MMA@3")
     overlap = bool(cn and cx and cn[0] <= cx[1] and cx[0] <= cn[1])
     if abs(un - ux) <= MATCHED_MMA:
         if overlap:
-            return f"At matched utility neither NinjaDesc nor the m = {m} subspaces hide more ({figures})."
-        who = "NinjaDesc hides" if wn > wx else f"the m = {m} subspaces hide"
-        return f"At matched utility {who} more ({figures})."
+            return f"At matched utility neither NinjaDesc nor {who} {hide} more ({figures})."
+        ahead = "NinjaDesc hides" if wn > wx else f"{who} {hide}"
+        return f"At matched utility {ahead} more ({figures})."
     tie = " (their worst-case intervals overlap)" if overlap else ""
     if wn >= wx and un >= ux:
-        return f"NinjaDesc is ahead of the m = {m} subspaces on both axes ({figures}){tie}."
+        return f"NinjaDesc is ahead of {who} on both axes ({figures}){tie}."
     if wx >= wn and ux >= un:
-        return f"The m = {m} subspaces are ahead of NinjaDesc on both axes ({figures}){tie}."
-    more = "NinjaDesc hides more and matches" if wn > wx else f"the m = {m} subspaces hide more and match"
-    return (f"Against the m = {m} subspaces neither is ahead on both axes: {more} less "
+        return f"{Who} {are} ahead of NinjaDesc on both axes ({figures}){tie}."
+    more = "NinjaDesc hides more and matches" if wn > wx else f"{who} {hide} more and {'match' if plural else 'matches'}"
+    return (f"Against {who} neither is ahead on both axes: {more} less "
             f"({figures}){tie}; at matched utility it takes a NinjaDesc point of that MMA@3 to tell.")
 
 
@@ -145,10 +163,13 @@ def _model_name(model: str | None) -> str:
 
 
 def _baseline_line(x: dict[str, Any], base: str) -> str:
-    """A subspace baseline row: the same columns, its worst case over the recoveries."""
+    """A baseline row: the same columns, its worst case over its attacks."""
     wc = x.get("worst_case") or {}
     attack = f" ({wc['attack']})" if wc.get("attack") else ""
-    return (f"| {base.upper() if base == 'sift' else base} lifted to subspaces (m = {x['subspace_dim']}) "
+    name = base.upper() if base == "sift" else base
+    what = (f"{name} lifted to subspaces (m = {x['subspace_dim']})" if "subspace_dim" in x
+            else f"{name} + noise (σ = {x['noise_sigma']:g})")
+    return (f"| {what} "
             f"| {x['ssim']:.3f}{_ci(x.get('ssim_ci'), '{:.3f}')} "
             f"| {_pct(x.get('gap_closed_pct'))} %{_ci(x.get('gap_closed_ci_pct'), '{:.0f}')} "
             f"| {_pct(wc.get('gap_closed'))} %{_ci(wc.get('ci'), '{:.0f}')}{attack} "
