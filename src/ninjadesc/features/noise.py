@@ -20,7 +20,6 @@ import torch
 
 from ninjadesc.utils import NinjaError
 
-_MASK = np.uint64(0xFFFFFFFFFFFFFFFF)
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 
 
@@ -35,8 +34,8 @@ def row_hash(x: np.ndarray, seed: int = 0) -> np.ndarray:
     """A 64-bit hash of each row of ``x`` ``(N, D)`` float, from its values rounded to 2⁻²⁰ (so that
     the float32 round trip of a descriptor keeps its hash): ``(N,)`` uint64."""
     q = np.round(np.asarray(x, dtype=np.float64) * (1 << 20)).astype(np.int64).view(np.uint64)
-    h = np.full(q.shape[0], np.uint64(seed) * _GOLDEN + np.uint64(1), dtype=np.uint64)
-    with np.errstate(over="ignore"):
+    with np.errstate(over="ignore"):  # uint64 arithmetic wraps, as the hash intends
+        h = np.full(q.shape[0], np.uint64(seed) * _GOLDEN + np.uint64(1), dtype=np.uint64)
         for j in range(q.shape[1]):
             h = _mix(h ^ q[:, j] + np.uint64(j) * _GOLDEN)
     return h
