@@ -228,6 +228,18 @@ def _errorbar(ax, xs, pts: list[tuple[float, list[float] | None]], **kw) -> None
     ax.errorbar(xs, ys, yerr=[[y - c[0] for y, c in zip(ys, cis)], [c[1] - y for y, c in zip(ys, cis)]], **kw)
 
 
+def _baseline_points(ax, rows: list[dict[str, Any]], matrix: bool, fmt: str, color: str, label: str, tag) -> None:
+    """A baseline's rows as hollow markers (95 % CI) at their MMA@3 % of raw, each named by ``tag(row)``."""
+    rows = [x for x in rows if x.get("mma@3_change_pct") is not None]
+    if not rows:
+        return
+    xs = [100.0 + x["mma@3_change_pct"] for x in rows]
+    pts = [_privacy_points(x, matrix) for x in rows]
+    _errorbar(ax, xs, pts, fmt=fmt, ms=5, color=color, mfc="white", capsize=2, label=label)
+    for x, xx, (y, _) in zip(rows, xs, pts):
+        ax.annotate(tag(x), (xx, y), textcoords="offset points", xytext=(4, -9), fontsize=7, color=color)
+
+
 def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
     """Left: the frontier — attacker SSIM (95 % CI) against whole-image MMA@3 relative to raw, with
     the descriptor-free floor; with an attack matrix the solid line is the worst case over the
@@ -250,22 +262,10 @@ def tradeoff_plot(results: dict[str, Any], path: Path) -> Path:
             ax.plot(xs, [p[1]["ssim"] for p in pts], "--", ms=4, color=color, alpha=0.6, label=f"{base}, direct")
         for (name, _, _), x, (y, _) in zip(pts, xs, main):
             ax.annotate(name, (x, y), textcoords="offset points", xytext=(4, 3), fontsize=7, color=color)
-        noisy = [x for k, x in r.items() if k.startswith("noise_") and x.get("mma@3_change_pct") is not None]
-        if noisy:  # the noise baseline: its own points
-            nx = [100.0 + x["mma@3_change_pct"] for x in noisy]
-            _errorbar(ax, nx, [_privacy_points(x, matrix) for x in noisy], fmt="^", ms=5, color=color, mfc="white",
-                      capsize=2, label=f"{base} + noise")
-            for x, xx in zip(noisy, nx):
-                ax.annotate(f"σ={x['noise_sigma']:g}", (xx, _privacy_points(x, matrix)[0]), textcoords="offset points",
-                            xytext=(4, -9), fontsize=7, color=color)
-        subs = [x for k, x in r.items() if k.startswith("subspace_m") and x.get("mma@3_change_pct") is not None]
-        if subs:  # the baseline: its own points, not on NinjaDesc's λ line
-            sx = [100.0 + x["mma@3_change_pct"] for x in subs]
-            _errorbar(ax, sx, [_privacy_points(x, matrix) for x in subs], fmt="s", ms=5, color=color, mfc="white",
-                      capsize=2, label=f"{base} lifted to subspaces")
-            for x, xx in zip(subs, sx):
-                ax.annotate(f"m={x['subspace_dim']}", (xx, _privacy_points(x, matrix)[0]), textcoords="offset points",
-                            xytext=(4, -9), fontsize=7, color=color)
+        # the baselines: their own points, not on NinjaDesc's λ line
+        for prefix, fmt, name, tag in (("subspace_m", "s", f"{base} lifted to subspaces", lambda x: f"m={x['subspace_dim']}"),
+                                       ("noise_", "^", f"{base} + noise", lambda x: f"σ={x['noise_sigma']:g}")):
+            _baseline_points(ax, [x for k, x in r.items() if k.startswith(prefix)], matrix, fmt, color, name, tag)
         for a in (ax, bx):
             a.axhline(b["floor_ssim"], color=color, ls="--", lw=1, alpha=0.7)
         ax.annotate(f"floor ({b['floor_from']})", (ax.get_xlim()[0], b["floor_ssim"]), fontsize=6, color=color,
