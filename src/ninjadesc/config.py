@@ -320,10 +320,7 @@ class Config:
 
     @classmethod
     def load(cls, path: str | Path) -> Config:
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"config file {path} does not exist")
-        return cls.from_dict(yaml.safe_load(path.read_text()) or {})
+        return cls.from_dict(_read_yaml(path))
 
     def with_overrides(self, overrides: list[str] | dict[str, Any]) -> Config:
         """Return a copy with dotted-key overrides applied (``["attack.steps=100", ...]``)."""
@@ -545,9 +542,9 @@ def load_config(preset: str | None = None, config_file: str | Path | None = None
     it ran, so that old bench cells are recognised as such); given here, as the settings of a new
     command, it gets its preset's cap instead, so that the learned inverse trains to convergence."""
     if config_file is not None:
-        cfg = Config.load(config_file)
-        att = (yaml.safe_load(Path(config_file).read_text()) or {}).get("attack")
-        if isinstance(att, dict) and "inverse_mlp_steps" in att and "inverse_mlp_max_steps" not in att:
+        raw = _read_yaml(config_file)
+        cfg = Config.from_dict(raw)
+        if _predates_inverse_cap(raw):
             cap = (get_preset(cfg.preset) if cfg.preset in _PRESET_OVERRIDES else Config()).attack.inverse_mlp_max_steps
             import logging
 
@@ -587,13 +584,26 @@ def _set_dotted(d: dict[str, Any], key: str, value: Any) -> None:
     node[parts[-1]] = copy.deepcopy(value)
 
 
+def _read_yaml(path: str | Path) -> Any:
+    """A config file's YAML, as written (before :func:`_migrate`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    return yaml.safe_load(path.read_text()) or {}
+
+
+def _predates_inverse_cap(d: Any) -> bool:
+    """Whether config dict ``d`` was written when the learned inverse trained a fixed budget (no cap)."""
+    att = d.get("attack") if isinstance(d, dict) else None
+    return isinstance(att, dict) and "inverse_mlp_steps" in att and "inverse_mlp_max_steps" not in att
+
+
 def _migrate(d: Any) -> Any:
     """Read a config written before a key was renamed or added: ``joint_stage.inverse_weight`` was Ψ's
     weight beside λ (Θ: L_util − λ·L_recon − w·L_inv); ``inverse_ratio`` is relative to λ, so it is
     w / λ. An ``attack.inverse_mlp_steps`` without ``inverse_mlp_max_steps`` was a fixed budget (one round)."""
-    att = d.get("attack") if isinstance(d, dict) else None
-    if isinstance(att, dict) and "inverse_mlp_steps" in att and "inverse_mlp_max_steps" not in att:
-        d = {**d, "attack": {**att, "inverse_mlp_max_steps": 0}}
+    if _predates_inverse_cap(d):
+        d = {**d, "attack": {**d["attack"], "inverse_mlp_max_steps": 0}}
     js = d.get("joint_stage") if isinstance(d, dict) else None
     if not isinstance(js, dict) or "inverse_weight" not in js:
         return d

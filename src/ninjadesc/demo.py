@@ -227,8 +227,8 @@ def summary_table(m: dict[str, Any]) -> str:
                      f"{interval('gap_closed', 100, '.0f')} of that gap")
         lines.append(f"(95 % intervals over the {m['attack_raw']['n_images']} photos, one attacker seed each"
                      + ("" if ci.get("gap_closed") else "; the share has none where the leak's reaches zero") + ")")
-    if worst_case_line(m):
-        lines.append(worst_case_line(m))
+    if line := worst_case_line(m):
+        lines.append(line)
     return "\n".join(lines)
 
 

@@ -153,10 +153,9 @@ def _figure_lines(f: dict[str, Any]) -> list[str]:
                         else "")
                      + (f"; MMA@3 {f['mma3_pct_of_raw']:.1f} % of raw" if f.get("mma3_pct_of_raw") is not None else "")
                      + (f"; FPR95 {100 * f['fpr95']:.1f} %" if f.get("fpr95") is not None else ""))
-    faces = [(what, f.get(key)) for key, what in (("faces", "its fresh attacker's"),
-                                                  ("faces_inverse", "the learned inverse's")) if f.get(key)]
     # the rate is over the photos whose original shows a face to the detector (n_with_face)
-    faces = [(what, x) for what, x in faces if x.get("face_detect_rate") is not None]
+    faces = [(what, f[key]) for key, what in (("faces", "its fresh attacker's"), ("faces_inverse", "the learned inverse's"))
+             if (f.get(key) or {}).get("face_detect_rate") is not None]
     if faces:
         lines.append("  faces found in " + ", ".join(
             f"{round(x['face_detect_rate'] * x.get('n_with_face', x['n_images']))} of "

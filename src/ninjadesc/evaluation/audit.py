@@ -98,8 +98,8 @@ def run_audit(images, out: Path, name: str = "sift", cache_dir=None, skip_bad: b
     gap_txt = ("" if metrics["gap_closed_pct"] is None else
                f"<p>NinjaDesc closes {metrics['gap_closed_pct']:.0f} % of the gap between raw {html.escape(base)} and "
                f"keypoints only on these photos.</p>")
-    if worst_case_line(metrics):
-        gap_txt += f"<p><b>{html.escape(worst_case_line(metrics))}</b></p>"
+    if line := worst_case_line(metrics):
+        gap_txt += f"<p><b>{html.escape(line)}</b></p>"
     page = (f"<!doctype html><html><head><meta charset='utf-8'><title>ninjadesc audit</title><style>"
             f"body{{font-family:sans-serif;max-width:1000px;margin:2em auto}}td,th{{border:1px solid #ccc;"
             f"padding:3px 8px}}table{{border-collapse:collapse}}img{{max-width:100%}}</style></head><body>"
@@ -130,7 +130,7 @@ def format_audit(m: dict[str, Any]) -> str:
         lines.append(f"  {title.format(base=m['base']):<24} SSIM {r['ssim']:.3f}{face}")
     if m["gap_closed_pct"] is not None:
         lines.append(f"  NinjaDesc closes {m['gap_closed_pct']:.0f} % of the raw → keypoints-only gap")
-    if worst_case_line(m):
-        lines.append(worst_case_line(m))
+    if line := worst_case_line(m):
+        lines.append(line)
     lines.append(m["caveat"])
     return "\n".join(lines) + "\n"
