@@ -632,6 +632,40 @@ def test_bench_noise_baseline_rows(photo_sets, sequences, tmp_path):
     r = CliRunner().invoke(cli, args)
     assert r.exit_code == 0 and "nothing recomputed" in r.output
 
+def test_bench_a_model_sent_with_noise(photo_sets, sequences, tmp_path):
+    """--model noise:SIGMA:pretrained:sift: the packaged NinjaNet with noise on its output as the λ row
+    (an operating point below the model's utility); its cells are never taken for the plain model's,
+    and its results cannot stand in the packaged model's card."""
+    from ninjadesc.pretrained import add_bench, model_dir
+    from ninjadesc.utils import NinjaError
+
+    from conftest import bench_args
+
+    out = tmp_path / "b"
+    spec = "noise:0.15:pretrained:sift"
+    args = bench_args(photo_sets, sequences, out, "--model", spec, "--attacks", "direct,inverse-mlp", "--preset", "tiny")
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "results.json").read_text())
+    row_dir = out / "sift" / "lam_10"
+    assert res["model"] == spec and res["model_noise"] == 0.15
+    assert json.loads((row_dir / "model.json").read_text())["noise"] == 0.15
+    for cell in ("attack", "attack_inverse-mlp", "utility"):
+        assert json.loads((row_dir / cell / "metrics.json").read_text())["descriptor"] == spec
+    row = res["bases"]["sift"]["rows"]["lam_10"]
+    assert row["model_noise"] == 0.15 and set(row["attacks"]) == {"direct", "inverse-mlp"}
+    assert "NinjaDesc λ=10 + noise, σ = 0.15" in (out / "report.md").read_text()
+    with pytest.raises(NinjaError, match="not pretrained:sift"):
+        add_bench(model_dir("pretrained:sift"), out / "results.json")
+    # the same weights without noise are another descriptor: the row's cells are retired, then redone
+    plain = bench_args(photo_sets, sequences, out, "--model", "pretrained:sift", "--attacks", "direct", "--preset", "tiny")
+    r = CliRunner().invoke(cli, plain)
+    assert r.exit_code == 0, r.output
+    assert (out / "sift" / "lam_10.stale" / "attack" / "metrics.json").is_file()
+    assert json.loads((row_dir / "attack" / "metrics.json").read_text())["descriptor"] == "pretrained:sift"
+    assert "model_noise" not in json.loads((out / "results.json").read_text())
+
+
 def test_bench_a_trained_model_without_training(photo_sets, sequences, tmp_path):
     """--model pretrained:sift: the packaged NinjaNet is its λ's row beside raw and the floor; nothing is
     trained, a rerun reuses every cell, and the row's cells are redone for another NinjaNet."""

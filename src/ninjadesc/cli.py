@@ -562,7 +562,8 @@ def _seed_list(option: str, text: str | None) -> list[int] | None:
               "(joint_stage.lam) and 10× it; cpu: 0,10,100]")
 @click.option("--model", default=None, metavar="RUN|pretrained:NAME",
               help="bench this trained NinjaDesc instead of training: its row (its own λ) beside raw, the floor "
-                   "and any --baselines, with no --lams or --train-seeds; e.g. pretrained:sift")
+                   "and any --baselines, with no --lams or --train-seeds; e.g. pretrained:sift, or "
+                   "noise:0.15:pretrained:sift for the model sent with noise (an operating point of less utility)")
 @click.option("--seeds", default=None, help="attacker seeds for the headline cells (raw, keypoints only, the default "
               "λ), e.g. 0,1,2; the config's seed (runtime.seed) is always included; extra seeds add cells to the "
               "same folder")
@@ -598,12 +599,13 @@ def bench(images_all, split, skip_bad_images, train_images, val_images, test_ima
     from ninjadesc.bench import Bench, default_lams
 
     if model is not None:
-        from ninjadesc.evaluation.spec import read_run
+        from ninjadesc.evaluation.spec import read_run, split_noise
 
         if lams or train_seeds:
             raise click.UsageError("--model benches a model already trained: drop --lams and --train-seeds (its "
                                    "row is its own λ, its training seed its own)")
-        mcfg = read_run(model)[0]  # a missing run folder or an unknown pretrained name is refused here
+        # a missing run folder or an unknown pretrained name is refused here
+        mcfg = read_run(split_noise(model)[1])[0]
         bases = bases or mcfg.base
         lam_list = [mcfg.joint_stage.lam]
         cfg = cfg.with_overrides({"joint_stage.lam": mcfg.joint_stage.lam})  # the model's row is the headline

@@ -407,11 +407,18 @@ _PRESET_OVERRIDES: dict[str, dict[str, Any]] = {
         "joint_stage.steps_per_epoch": 250,
         "joint_stage.patch_batch": 512,
         "joint_stage.image_batch": 8,
-        # a second adversary from the start of stage 3, the learned inverse Ψ, at 0.3 of λ's weight: on
-        # validation the share of the gap closed rises from 62 to 83 % against a fresh attacker, from 45
-        # to 76 % against a 4,000-step one and from 22 to 30 % against the learned inverse, at the same
-        # MMA@3; the price is at the patch level (validation FPR95 0.93 instead of 0.59) and Ψ's steps
-        "joint_stage.inverse_ratio": 0.3,
+        # a second adversary from the start of stage 3, the learned inverse Ψ, at λ's weight (μ = 1) and
+        # trained five steps per Θ-step. At 0.3 of λ's weight and one step (the packaged model's recipe)
+        # the share of the gap closed on validation rose from 62 to 83 % against a fresh attacker and
+        # from 22 to 30 % against a 2,000-step inverse, at the same MMA@3 (price: validation FPR95 0.93
+        # instead of 0.59); against the inverse trained to convergence μ = 1 with five Ψ-steps closes
+        # 30 % [27, 34] of the gap instead of 18 % [16, 20] (paired SSIM −0.029 [−0.034, −0.024]) at
+        # 89.6 % of raw MMA@3 on the validation pairs instead of 92.2 % (207 harder pairs: 87.1 against
+        # 88.0 %; on test 29 % against 17 %, at 98.3 against 97.6 %); one training seed
+        # (docs/frontier.md). Five Ψ-steps alone did not move it (19 %); the price is four more Ψ-steps
+        # per Θ-step
+        "joint_stage.inverse_ratio": 1.0,
+        "joint_stage.psi_steps": 5,
         # the utility projection above L_util 0.5: Θ spends matching down to that level and is held
         # there. On validation it closes 72 % [68, 76] of the raw→floor gap instead of 87 % [83, 90]
         # (still above the 70 % goal) at 92.2 % of raw MMA@3 instead of 90.7 %; in the late epochs the

@@ -261,18 +261,31 @@ class Cells:
         another NinjaNet is read back as this model's."""
         if self.model is None or not self.d.is_main:
             return
-        from ninjadesc.pretrained import run_dir, sha256
+        from ninjadesc.pretrained import sha256
 
-        want = {"model": self.model, "ninjanet_sha256": sha256(run_dir(self.model) / "ninjanet.safetensors")}
+        folder, sigma = self.model_parts()
+        want = {"model": self.model, "ninjanet_sha256": sha256(folder / "ninjanet.safetensors")}
+        if sigma:  # the same weights with noise on their output are another descriptor
+            want["noise"] = sigma
         row = self.run_dir(self.bases[0], self.lams[0])
         have = read_json(row / MODEL_FILE) if (row / MODEL_FILE).is_file() else None
-        if row.exists() and (have or {}).get("ninjanet_sha256") != want["ninjanet_sha256"]:
+        same = have is not None and all(have.get(k, 0.0) == want.get(k, 0.0) for k in ("ninjanet_sha256", "noise"))
+        if row.exists() and not same:
             log.warning("bench: %s holds %s: moved to %s.stale", row,
-                        f"the cells of {have['model']} with other weights" if have else "a trained run's cells", row.name)
+                        f"the cells of {have['model']}" if have else "a trained run's cells", row.name)
             retire(row, self.out)
         row.mkdir(parents=True, exist_ok=True)
         self.base_cfg(self.bases[0]).save(row / "config.yaml")  # as every cell's folder has (see retire)
         write_json(row / MODEL_FILE, want)
+
+    def model_parts(self) -> tuple[Path, float]:
+        """With ``--model``: the model's run folder and the noise σ on its descriptors (0: none;
+        ``--model noise:SIGMA:SPEC`` benches SPEC's NinjaDesc as sent with noise)."""
+        from ninjadesc.evaluation.spec import split_noise
+        from ninjadesc.pretrained import run_dir
+
+        sigma, inner = split_noise(self.model)
+        return run_dir(inner), sigma
 
     def subspace_dims(self) -> list[int]:
         """The subspace baseline's dimensions (none without ``--baselines subspace``)."""

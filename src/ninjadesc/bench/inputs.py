@@ -128,16 +128,15 @@ def check_model(b: Cells) -> None:
     """``--model``: a NinjaDesc of the bench's base that never saw the test photos, and no attack it cannot take."""
     from ninjadesc.evaluation.attack import check_run_photos
     from ninjadesc.evaluation.spec import resolve
-    from ninjadesc.pretrained import run_dir
 
     desc = resolve(b.model, b.weights.get(b.bases[0]))  # a missing folder, an unknown name, a bad checksum
     if desc.kind != "run":
-        raise NinjaError(f"--model takes a training run folder or pretrained:NAME, got {b.model!r} (raw:, kponly: "
-                         f"and the other descriptors are rows of every bench already)")
+        raise NinjaError(f"--model takes a training run folder or pretrained:NAME (optionally as noise:SIGMA:…), got "
+                         f"{b.model!r} (raw:, kponly: and the other descriptors are rows of every bench already)")
     if desc.base.name != b.bases[0]:
         raise NinjaError(f"--model {b.model} is a NinjaDesc of {desc.base.name}, not of --bases {b.bases[0]}: "
                          f"drop --bases or name its base")
     check_run_photos(desc.run, b.images["test"])
-    if "adaptive" in b.attack_names and not (run_dir(b.model) / "inversion.safetensors").is_file():
+    if "adaptive" in b.attack_names and not (b.model_parts()[0] / "inversion.safetensors").is_file():
         raise NinjaError(f"--attacks adaptive fine-tunes a run's co-trained adversary, which {b.model} does not "
                          f"ship: drop adaptive from --attacks")

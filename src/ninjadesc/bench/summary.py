@@ -264,6 +264,8 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
     if bench.model is not None:  # which weights the name stood for (a packaged model's card checks it)
         claim = bench.run_dir(bench.bases[0], bench.lams[0]) / MODEL_FILE
         out["model_ninjanet_sha256"] = read_json(claim)["ninjanet_sha256"] if claim.is_file() else None
+        if sigma := bench.model_parts()[1]:  # --model noise:SIGMA:…: those weights, sent with noise
+            out["model_noise"] = sigma
     total = 0.0
     mean_wall = 0.0
     for base, b in per_base.items():
@@ -281,7 +283,8 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
             seeds_row = (train_seed_row(att, util, r["train_seed_runs"], raw_u, bench.train_seeds)
                          if r.get("train_seed_runs") else {})
             # the row's own figures: the mean over training seeds; the matrix: the config training seed's
-            rows[lam_name(lam)] = {"lambda": lam, **att, **util, **seeds_row,
+            rows[lam_name(lam)] = {"lambda": lam, **({"model_noise": out["model_noise"]} if "model_noise" in out else {}),
+                                   **att, **util, **seeds_row,
                                    **matrix_row(r["attack"][0], r.get("matrix"), raw0, floors0, seed),
                                    "train_wall_s": r["train"].get("wall_s"),
                                    "adversary_val_ssim": _selected(r["train"].get("stages", {}).get("stage3_joint", {})).get(

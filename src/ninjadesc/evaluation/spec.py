@@ -251,7 +251,7 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
         return Descriptor(spec, "mean-image")
     kind, _, rest = spec.partition(":")
     if kind == "noise":
-        return _noisy(spec, rest, weights, device, precision)
+        return _noisy(spec, weights, device, precision)
     if kind == "raw" and rest:
         return Descriptor(spec, "raw", base=build_base(rest, weights, device))
     if kind == "subspace" and rest:
@@ -279,8 +279,11 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
                      f"file:PATH.h5, mean-image, pretrained:NAME or a training run folder")
 
 
-def _noisy(spec: str, rest: str, weights, device, precision) -> Descriptor:
-    """``noise:SIGMA:SPEC``: SPEC resolved, with its descriptors' noise set."""
+def split_noise(spec: str) -> tuple[float, str]:
+    """``noise:SIGMA:SPEC`` → ``(SIGMA, SPEC)``; any other spec → ``(0.0, spec)``."""
+    kind, _, rest = spec.strip().partition(":")
+    if kind != "noise":
+        return 0.0, spec.strip()
     sigma, _, inner = rest.partition(":")
     try:
         value = float(sigma)
@@ -290,6 +293,12 @@ def _noisy(spec: str, rest: str, weights, device, precision) -> Descriptor:
         raise NinjaError(f"cannot understand descriptor {spec!r}: write noise:SIGMA:SPEC with SIGMA a positive "
                          f"number (the noise's norm relative to the descriptor's, e.g. 0.5) and SPEC raw:NAME, a "
                          f"run folder or pretrained:NAME")
+    return value, inner
+
+
+def _noisy(spec: str, weights, device, precision) -> Descriptor:
+    """``noise:SIGMA:SPEC``: SPEC resolved, with its descriptors' noise set."""
+    value, inner = split_noise(spec)
     d = resolve(inner, weights, device, precision)
     if d.kind not in ("raw", "run") or d.noise:
         raise NinjaError(f"noise:SIGMA:SPEC adds noise to descriptors a network computes: SPEC must be raw:NAME, a "

@@ -44,7 +44,8 @@ def _label(base: str, key: str, x: dict[str, Any]) -> str:
         return f"{base} + noise, σ = {x['noise_sigma']:g}"
     if key in ("kponly", "mean-image"):
         return {"kponly": "keypoints only", "mean-image": "mean image"}[key]
-    return f"NinjaDesc λ={x['lambda']:g}"
+    noise = f" + noise, σ = {x['model_noise']:g}" if x.get("model_noise") else ""
+    return f"NinjaDesc λ={x['lambda']:g}{noise}"
 
 
 HEADLINE_ATTACKS = ("direct", "inverse-mlp", "adaptive")  # always a column of the headline table
