@@ -91,7 +91,13 @@ def test_the_frontier_puts_every_benchs_rows_in_one_figure_once(tmp_path):
     from ninjadesc.report.frontier import collect, frontier_table
 
     a, b = tmp_path / "a.json", tmp_path / "b.json"
-    a.write_text(json.dumps(_bench_results("pretrained:sift", [(10.0, 97.6, 16.6, 71.3)], [(2, 97.9, 32.9)])))
+    packaged = _bench_results("pretrained:sift", [(10.0, 97.6, 16.6, 71.3)], [(2, 97.9, 32.9)])
+    # bench --faces: the row's faces are its worst attack's (the learned inverse's 10 of 11 here)
+    packaged["faces"] = {"raw:sift": {"face_detect_rate": 1.0, "n_images": 11, "n_with_face": 11},
+                         "sift lam_10": {"face_detect_rate": 0.0, "n_images": 11, "n_with_face": 11},
+                         "sift lam_10 (inverse-mlp)": {"face_detect_rate": 10 / 11, "n_images": 11, "n_with_face": 11},
+                         "sift lam_100 (inverse-mlp)": {"face_detect_rate": 1.0, "n_images": 11, "n_with_face": 11}}
+    a.write_text(json.dumps(packaged))
     b.write_text(json.dumps(_bench_results(None, [(10.0, 98.3, 29.4, 82.0), (100.0, 90.0, 40.0, 85.0)],
                                            [(2, 97.9, 32.9)])))
     pts = collect([a, b], ["packaged"])
@@ -100,7 +106,9 @@ def test_the_frontier_puts_every_benchs_rows_in_one_figure_once(tmp_path):
     assert pts[0]["worst_ci"] == pytest.approx([15.6, 17.6]) and pts[0]["worst_attack"] == "inverse-mlp"
     table = frontier_table(pts)
     assert table.index("sift λ = 100") < table.index("sift subspaces") < table.index("packaged")  # most private first
-    assert "| packaged | 17 % [16, 18] (inverse-mlp) | 71 % [69, 73] | 97.6 % |" in table
+    assert pts[0]["faces"] == (10, 11) and pts[1]["faces"] is None and pts[2]["faces"] is None
+    assert "| packaged | 17 % [16, 18] (inverse-mlp) | 71 % [69, 73] | 97.6 % | 10 of 11 |" in table
+    assert "| sift λ = 10 | 29 % [28, 30] (inverse-mlp) | 82 % [80, 84] | 98.3 % | – |" in table
     r = CliRunner().invoke(cli, ["frontier", str(a), str(b), "--label", "packaged", "--out", str(tmp_path / "f.png")])
     assert r.exit_code == 0, r.output
     assert table in r.output and Image.open(tmp_path / "f.png").size[0] > 500

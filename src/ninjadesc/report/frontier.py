@@ -26,7 +26,8 @@ GOAL_GAP, GOAL_MMA = 60.0, 95.0
 def frontier_points(results: dict[str, Any], label: str | None = None) -> list[dict[str, Any]]:
     """One point per NinjaDesc λ row and baseline row of a bench's results: ``{label, kind
     ('ninjadesc' | 'subspace' | 'noise'), mma3_pct (MMA@3, % of raw), worst (gap closed %, worst case),
-    worst_ci, worst_attack, direct (gap closed %, direct attack), direct_ci}``; rows without
+    worst_ci, worst_attack, direct (gap closed %, direct attack), direct_ci, faces ((found, of) or
+    None)}``; rows without
     utility or a worst case are left out. ``label`` names the bench's NinjaDesc rows (default: the
     benched model, or base and λ)."""
     pts = []
@@ -44,11 +45,23 @@ def frontier_points(results: dict[str, Any], label: str | None = None) -> list[d
             else:
                 name = f"{label or base} λ = {x['lambda']:g}"
             wc = x["worst_case"]
-            pts.append({"label": name, "kind": "subspace" if sub else "noise" if noisy else "ninjadesc",
+            pts.append({"label": name, "faces": _faces_found(results, base, key), "kind": "subspace" if sub else "noise" if noisy else "ninjadesc",
                         "mma3_pct": 100.0 + x["mma@3_change_pct"], "worst": wc["gap_closed"], "worst_ci": wc.get("ci"),
                         "worst_attack": wc.get("attack"), "direct": x.get("gap_closed_pct"),
                         "direct_ci": x.get("gap_closed_ci_pct")})
     return pts
+
+
+def _faces_found(results: dict[str, Any], base: str, key: str) -> tuple[int, int] | None:
+    """``(found, of)``: the most face photos on which the detector found a face in one of the row's
+    attacks' reconstructions (``bench --faces``; the worst case over its attacks), or None where its
+    faces were not scored."""
+    scored = [v for k, v in (results.get("faces") or {}).items() if k == f"{base} {key}" or k.startswith(f"{base} {key} (")]
+    if not scored:
+        return None
+    v = max(scored, key=lambda v: v["face_detect_rate"])
+    n = v.get("n_with_face", v["n_images"])
+    return round(v["face_detect_rate"] * n), n
 
 
 def collect(files: list[Path], labels: list[str] | None = None) -> list[dict[str, Any]]:
@@ -81,11 +94,13 @@ def frontier_table(pts: list[dict[str, Any]]) -> str:
     def ci(v):
         return "" if not v else f" [{v[0]:.0f}, {v[1]:.0f}]"
 
-    lines = ["| descriptor | gap closed, worst case | gap closed, direct | MMA@3, % of raw |", "|---|---|---|---|"]
+    lines = ["| descriptor | gap closed, worst case | gap closed, direct | MMA@3, % of raw | faces found, worst case |",
+             "|---|---|---|---|---|"]
     for p in sorted(pts, key=lambda p: -p["worst"]):
         direct = "–" if p["direct"] is None else f"{p['direct']:.0f} %{ci(p['direct_ci'])}"
+        faces = "–" if not p.get("faces") else "{} of {}".format(*p["faces"])
         lines.append(f"| {p['label']} | {p['worst']:.0f} %{ci(p['worst_ci'])} ({p['worst_attack']}) | {direct} "
-                     f"| {p['mma3_pct']:.1f} % |")
+                     f"| {p['mma3_pct']:.1f} % | {faces} |")
     return "\n".join(lines) + "\n"
 
 
