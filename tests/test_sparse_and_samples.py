@@ -160,3 +160,21 @@ def test_unreadable_image_in_a_set(tmp_path, tiny_cfg, photo_sets):
         prepare_samples(s, build_base("sift"), tiny_cfg, cache_dir=tmp_path)
     out = prepare_samples(s, build_base("sift"), tiny_cfg, cache_dir=tmp_path, skip_bad=True)
     assert len(out) == len(good)
+
+
+def test_with_desc_puts_new_descriptors_on_the_valid_keypoints_only():
+    """``SampleSet.with_desc``: M values for the M valid keypoints in order, zeros elsewhere, of any
+    width (a 64-D NinjaDesc, a regressor's 128-D estimate); the original set is untouched."""
+    from ninjadesc.features.samples import SampleSet
+
+    valid = torch.tensor([[True, False, True], [False, True, False]])
+    desc = torch.randn(2, 3, 128)
+    s = SampleSet(torch.rand(2, 3, 8, 8), torch.zeros(2, 3, 2, dtype=torch.long), desc.clone(), valid,
+                  ["a", "b"], torch.tensor([False, True]), "sift")
+    values = torch.arange(3 * 64, dtype=torch.float32).reshape(3, 64)
+    t = s.with_desc(values)
+    assert t.desc.shape == (2, 3, 64) and t.names == ["a", "b"] and t.base_key == "sift"
+    assert torch.equal(t.desc[0, 0], values[0]) and torch.equal(t.desc[0, 2], values[1])
+    assert torch.equal(t.desc[1, 1], values[2])
+    assert not t.desc[~valid].any() and torch.equal(t.valid, valid) and torch.equal(t.flipped, s.flipped)
+    assert torch.equal(s.desc, desc)

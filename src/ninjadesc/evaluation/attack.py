@@ -351,10 +351,7 @@ def run_attack(cfg: Config, descriptor: Descriptor, train_images: ImageSet, val_
         meta["random_database_distance"] = float((db_base[pick] - true_base).norm(dim=1).mean())
         results_by = {}
         for key, e in est.items():
-            s = SampleSet(te_base.images, te_base.px, torch.zeros_like(te_base.desc), te_base.valid,
-                          te_base.names, te_base.flipped)
-            s.desc[s.valid] = e
-            p = predict(phi_raw, s, budget.batch, dev, amp)
+            p = predict(phi_raw, te_base.with_desc(e), budget.batch, dev, amp)
             results_by[key] = (p, batch_metrics(p, te_base.images))
             columns.append((key, p))
         te = te_base

@@ -117,7 +117,6 @@ def score_inverse(images, rows: list[tuple[str, Any, Path, Path]], cfg, device: 
     raw attacker's cell)``; each photo's base descriptors are encoded by the row's NinjaNet, mapped
     back by the cell's regressor and inverted by raw's attacker → reconstructions ``(N, 3, S, S)``."""
     from ninjadesc.evaluation.spec import Descriptor
-    from ninjadesc.features.samples import SampleSet
     from ninjadesc.inverter import predict
     from ninjadesc.utils import amp_dtype
 
@@ -126,9 +125,8 @@ def score_inverse(images, rows: list[tuple[str, Any, Path, Path]], cfg, device: 
     for key, desc, cell, raw_cell in rows:
         raw = Descriptor(f"raw:{desc.base.name}", "raw", base=desc.base)
         s = raw.samples(images, cfg, False, cache_dir, skip_bad, tag)
-        est = SampleSet(s.images, s.px, torch.zeros_like(s.desc), s.valid, s.names, s.flipped)
         with torch.no_grad():
-            est.desc[s.valid] = load_inverse(cell)(desc.encode(s.desc[s.valid]))
+            est = s.with_desc(load_inverse(cell)(desc.encode(s.desc[s.valid])))
         preds[key] = predict(load_attacker(raw_cell), est, cfg.attack.batch, device, amp)
     return preds
 

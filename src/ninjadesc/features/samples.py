@@ -68,6 +68,13 @@ class SampleSet(torch.utils.data.Dataset):
         return SampleSet(self.images[idx_t], self.px[idx_t], self.desc[idx_t], self.valid[idx_t],
                          [self.names[i] for i in idx_t.tolist()], self.flipped[idx_t], self.base_key)
 
+    def with_desc(self, values: torch.Tensor) -> SampleSet:
+        """The same photos and keypoints with other descriptors: ``values`` ``(M, D)`` for the M valid
+        keypoints in order (D may differ from the base's), zeros elsewhere; this set is left as it is."""
+        desc = values.new_zeros(*self.valid.shape, values.shape[-1])
+        desc[self.valid] = values
+        return SampleSet(self.images, self.px, desc, self.valid, self.names, self.flipped, self.base_key)
+
     def originals(self) -> SampleSet:
         """Only the unmirrored samples (what validation and test use)."""
         return self.subset(torch.nonzero(~self.flipped).flatten())

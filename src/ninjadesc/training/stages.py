@@ -190,11 +190,7 @@ def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescript
 # --------------------------------------------------------------------------- stage 2
 def encoded_samples(ninja: NinjaNet, base_samples: SampleSet) -> SampleSet:
     """A copy of ``base_samples`` whose descriptors are Θ's (eval mode) NinjaDescs."""
-    s = base_samples.subset(torch.arange(len(base_samples)))
-    enc = ninja.encode(s.desc[s.valid])
-    s.desc = s.desc.new_zeros(*s.desc.shape[:-1], enc.shape[-1])
-    s.desc[s.valid] = enc
-    return s
+    return base_samples.with_desc(ninja.encode(base_samples.desc[base_samples.valid]))
 
 
 def stage_inversion(ninja: NinjaNet, train: SampleSet, val: SampleSet, cfg: Config, folder: Path, d: DistInfo,
