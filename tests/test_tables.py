@@ -118,3 +118,25 @@ def test_the_frontier_puts_every_benchs_rows_in_one_figure_once(tmp_path):
     empty.write_text(json.dumps(_bench_results()))
     with pytest.raises(NinjaError, match="no row with both a worst case and MMA@3"):
         collect([empty])
+
+
+def test_a_frontier_block_is_written_from_its_results_files(tmp_path):
+    """``<!-- frontier-table: a.json=LABEL; b.json -->``: `ninjadesc tables` writes the frontier table
+    of those benches between the marks (labels optional), and --check finds it stale after a change."""
+    import json
+
+    from ninjadesc.report.frontier import collect, frontier_table
+
+    (tmp_path / "r").mkdir()
+    a, b = tmp_path / "r" / "a.json", tmp_path / "r" / "b.json"
+    a.write_text(json.dumps(_bench_results("pretrained:sift", [(10.0, 97.6, 16.6, 71.3)])))
+    b.write_text(json.dumps(_bench_results(None, [(10.0, 98.3, 29.4, 82.0)])))
+    md = tmp_path / "page.md"
+    md.write_text("intro\n<!-- frontier-table: r/a.json=packaged ; r/b.json -->\nold\n<!-- /frontier-table -->\nend\n")
+    assert update(md) == ["r/a.json=packaged ; r/b.json"]
+    want = frontier_table(collect([a, b], ["packaged", None]))
+    assert f"<!-- frontier-table: r/a.json=packaged ; r/b.json -->\n{want}<!-- /frontier-table -->" in md.read_text()
+    assert "| packaged |" in want and "| sift λ = 10 |" in want and md.read_text().endswith("end\n")
+    assert update(md, check=True) == []
+    b.write_text(json.dumps(_bench_results(None, [(10.0, 98.3, 31.0, 82.0)])))
+    assert update(md, check=True) == ["r/a.json=packaged ; r/b.json"]

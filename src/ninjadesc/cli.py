@@ -465,7 +465,8 @@ def attack_report(folders, out) -> None:
 @click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False, exists=True))
 @click.option("--check", is_flag=True, help="change nothing; exit 1 if a table differs from its results file")
 def tables(files, check) -> None:
-    """Rewrite every `<!-- results-table: PATH -->` block of FILES from the results.json it names."""
+    """Rewrite every `<!-- results-table: PATH -->` block of FILES from the results.json it names,
+    and every `<!-- frontier-table: PATH=LABEL; PATH … -->` block from those benches' frontier."""
     from ninjadesc.report.tables import update
 
     stale = []

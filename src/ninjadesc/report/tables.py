@@ -7,6 +7,12 @@ the Markdown file::
     ... (written by `ninjadesc tables FILE.md`) ...
     <!-- /results-table -->
 
+A worst-case frontier over several benches (:func:`ninjadesc.report.frontier.frontier_table`) names
+its results files separated by ``;``, each optionally with ``=LABEL`` for its NinjaDesc rows::
+
+    <!-- frontier-table: results/a.json=packaged; results/b.json -->
+    <!-- /frontier-table -->
+
 :func:`update` rewrites what lies between them; ``check=True`` only reports the blocks that differ
 from their source (the test that keeps the README honest).
 """
@@ -19,7 +25,8 @@ from typing import Any
 
 from ninjadesc.utils import NinjaError, atomic_write_text, read_json
 
-BLOCK = re.compile(r"(<!-- results-table: (?P<src>[^>]+?) -->\n)(?P<body>.*?)(<!-- /results-table -->)", re.S)
+BLOCK = re.compile(r"(<!-- (?P<kind>results|frontier)-table: (?P<src>[^>]+?) -->\n)(?P<body>.*?)"
+                   r"(<!-- /(?P=kind)-table -->)", re.S)
 
 
 def _pct(v: float | None, fmt: str = "{:.0f}") -> str:
@@ -194,20 +201,29 @@ def update(md: str | Path, check: bool = False) -> list[str]:
     text = md.read_text()
     changed: list[str] = []
 
-    def fill(m: re.Match) -> str:
-        src = (md.parent / m["src"].strip()).resolve()
+    def source(name: str) -> Path:
+        src = (md.parent / name.strip()).resolve()
         if not src.is_file():
-            raise NinjaError(f"{md}: its results table names {m['src'].strip()}, which does not exist (relative "
+            raise NinjaError(f"{md}: its results table names {name.strip()}, which does not exist (relative "
                              f"to {md.parent}); run the bench and copy its results.json there, or fix the name")
-        body = results_table(read_json(src))
+        return src
+
+    def fill(m: re.Match) -> str:
+        if m["kind"] == "frontier":
+            from ninjadesc.report.frontier import collect, frontier_table
+
+            entries = [e.partition("=") for e in m["src"].split(";") if e.strip()]
+            body = frontier_table(collect([source(f) for f, _, _ in entries], [lab.strip() or None for _, _, lab in entries]))
+        else:
+            body = results_table(read_json(source(m["src"])))
         if body != m["body"]:
             changed.append(m["src"].strip())
-        return m[1] + body + m[4]
+        return m[1] + body + m[5]
 
     new, n = BLOCK.subn(fill, text)
     if not n:
         raise NinjaError(f"{md} has no results-table block; mark one with <!-- results-table: PATH/results.json --> "
-                         f"and <!-- /results-table -->")
+                         f"and <!-- /results-table --> (or a frontier-table: PATH=LABEL; PATH … and /frontier-table)")
     if changed and not check:
         atomic_write_text(md, new)
     return changed
