@@ -189,7 +189,7 @@ def stage_utility(ninja: NinjaNet, pairs: PairDescriptors, val: LabelledDescript
 
 # --------------------------------------------------------------------------- stage 2
 def encoded_samples(ninja: NinjaNet, base_samples: SampleSet) -> SampleSet:
-    """A copy of ``base_samples`` whose descriptors are Θ's (eval mode) NinjaDescs."""
+    """``base_samples`` with Θ's (eval mode) NinjaDescs as its descriptors (photos shared, not copied)."""
     return base_samples.with_desc(ninja.encode(base_samples.desc[base_samples.valid]))
 
 
