@@ -45,8 +45,8 @@ def frontier_points(results: dict[str, Any], label: str | None = None) -> list[d
                 name = f"{label or base} λ = {x['lambda']:g}"
             wc = x["worst_case"]
             pts.append({"label": name, "kind": "subspace" if sub else "noise" if noisy else "ninjadesc",
-                        "faces": _faces_found(results, base, key), "mma3_pct": 100.0 + x["mma@3_change_pct"], "worst": wc["gap_closed"], "worst_ci": wc.get("ci"),
-                        "worst_attack": wc.get("attack"), "direct": x.get("gap_closed_pct"),
+                        "faces": _faces_found(results, base, key), "mma3_pct": 100.0 + x["mma@3_change_pct"],
+                        "worst": wc["gap_closed"], "worst_ci": wc.get("ci"), "worst_attack": wc.get("attack"), "direct": x.get("gap_closed_pct"),
                         "direct_ci": x.get("gap_closed_ci_pct")})
     return pts
 
