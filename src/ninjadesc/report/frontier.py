@@ -133,7 +133,7 @@ def frontier_plot(pts: list[dict[str, Any]], path: Path) -> Path:
     ax.set_ylabel("privacy: gap closed, % (95 % CI)")
     ax.set_title("filled: the worst case over the attacks; hollow: the direct attack", fontsize=8)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, loc="center left")
+    ax.legend(fontsize=6, loc="best")  # away from the points, wherever they lie
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
