@@ -425,16 +425,20 @@ def test_speed_refuses_bad_options_in_one_line(args, option):
     assert option in r.output and isinstance(r.exception, SystemExit) and "Traceback" not in r.output
 
 
-def test_training_throughput_times_the_joint_step_the_preset_trains():
-    """The speed benchmark's joint step includes Ψ's step exactly when stage 3 would train Ψ, and
-    runs the Θ-step in the precision stage 3 would."""
+def test_training_throughput_times_the_joint_step_the_preset_trains(monkeypatch):
+    """The speed benchmark's joint step includes Ψ's steps (all ``joint_stage.psi_steps`` of them)
+    exactly when stage 3 would train Ψ, and runs the Θ-step in the precision stage 3 would."""
     from ninjadesc.config import get_preset
     from ninjadesc.speed import format_report, training_throughput
+    from ninjadesc.training import stages
 
     import dataclasses
 
-    # the cpu preset's joint stage (Ψ at 0.3 of λ, the utility projection above L_util 0.5, margin 0.5,
-    # residual NinjaNet) at the tiny preset's sizes
+    pool_steps = []
+    real_pool_steps = stages.psi_pool_steps
+    monkeypatch.setattr(stages, "psi_pool_steps", lambda *a: (pool_steps.append(a[4]), real_pool_steps(*a))[1])
+    # the cpu preset's joint stage (Ψ at λ's weight, five Ψ-steps, the utility projection above L_util
+    # 0.5, margin 0.5, residual NinjaNet) at the tiny preset's sizes
     cpu = get_preset("cpu")
     assert cpu.joint_stage.utility_projection and cpu.joint_stage.inverse_ratio > 0
     cpu_joint = {f"joint_stage.{k}": v for k, v in dataclasses.asdict(cpu.joint_stage).items()}
@@ -446,7 +450,10 @@ def test_training_throughput_times_the_joint_step_the_preset_trains():
     assert r["joint_theta_step_log"]["inverse_theta"] > 0 and r["joint_theta_step_log"]["recon_theta"] > 0
     assert r["joint_image_batch"] == 3 and r["joint_patch_batch"] == 64
     report = format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1}, "training": r})
-    assert "with Ψ's step" in report and "utility projection" in report
+    assert r["joint_psi_steps"] == cpu.joint_stage.psi_steps == 5 and "with 5 Ψ-steps" in report
+    assert pool_steps and set(pool_steps) == {4}  # the four further Ψ-steps of every timed joint step
+    assert "utility projection" in report
+    pool_steps.clear()
     # where the step's time goes: three parts that add up, each timed (Ψ's only where there is one)
     share = r["joint_step_share"]
     assert set(share) == {"theta_step", "phi_steps", "psi_step"} and sum(share.values()) == pytest.approx(1)
@@ -461,7 +468,8 @@ def test_training_throughput_times_the_joint_step_the_preset_trains():
         assert not r["joint_utility_projection"] and "projected" not in r["joint_theta_step_log"]
         assert r["attacker_images_per_s"]["per_s"] > 0 and r["joint_images_per_s"]["per_s"] > 0
         report = format_report({"preset": "tiny", "environment": {"cpu": "x", "torch_threads": 1}, "training": r})
-        assert ("with Ψ's step" in report) is with_psi and "utility projection" not in report
+        assert ("with 1 Ψ-step)" in report) is with_psi and "utility projection" not in report
+    assert not pool_steps  # one Ψ-step: no further ones
     # an fp32 Θ-step under bf16 autocast (joint_stage.theta_amp=false) is timed as such and says so
     cfg = get_preset("tiny").with_overrides({"runtime.amp": "bf16", "joint_stage.theta_amp": False})
     r = training_throughput(cfg, 1, steps=1)

@@ -22,7 +22,7 @@ from typing import Any, Callable
 import torch
 
 from ninjadesc.config import Config
-from ninjadesc.utils import NinjaError, amp_dtype, autocast, environment, progress, write_json
+from ninjadesc.utils import NinjaError, amp_dtype, autocast, environment, make_generator, progress, write_json
 
 
 # The most one row of a table (one path at one size) may take, warm-up included: a row whose
@@ -241,8 +241,8 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     from ninjadesc.models.inverse import INVERSE_LR
     from ninjadesc.models.inversion import build_inversion, invert
     from ninjadesc.models.ninjanet import NinjaNet
-    from ninjadesc.training.stages import (MultiForward, inverse_weight, joint_inverse, joint_lr, phi_step, psi_step,
-                                           theta_step, theta_step_amp, utility_terms)
+    from ninjadesc.training.stages import (MultiForward, inverse_weight, joint_inverse, joint_lr, phi_step,
+                                           psi_pool_steps, psi_step, theta_step, theta_step_amp, utility_terms)
 
     dev = torch.device("cpu")
     amp = amp_dtype(cfg.runtime.amp, dev)
@@ -277,6 +277,11 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     mu = inverse_weight(cfg, lam)  # as stage 3 weighs Ψ; no Ψ without it
     psi = joint_inverse(cfg) if mu else None
     opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
+    # stage 3's further Ψ-steps (joint_stage.psi_steps − 1) draw from the training keypoints' base
+    # descriptors: a pool of random unit vectors of that size costs the same
+    pool = (torch.nn.functional.normalize(torch.randn(20_000, cfg.ninja.dim), dim=1)
+            if psi is not None and jc.psi_steps > 1 else None)
+    pool_g = make_generator(cfg.runtime.seed, "speed_psi_pool")
     theta_amp = theta_step_amp(cfg, amp)  # as stage 3 runs the Θ-step's pass through Φ
     terms = utility_terms(cfg)
     pa = torch.nn.functional.normalize(torch.randn(jc.patch_batch, cfg.ninja.dim), dim=1)
@@ -284,7 +289,7 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     joint_batches = [maps(jc.image_batch) for _ in range(jc.phi_steps)]
     theta = MultiForward(ninja)
     last: dict[str, float] = {}
-    parts = {"theta_step": 0.0, "phi_steps": 0.0, "psi_step": 0.0}  # seconds, over every timed call
+    parts = {"theta_step": 0.0, "phi_steps": 0.0, "psi_step": 0.0}  # seconds, over every timed call (psi: all k)
 
     def joint_steps():
         for _ in range(steps):
@@ -298,6 +303,8 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
             t2 = time.perf_counter()
             if psi is not None:
                 psi_step(ninja, psi, opt_psi, joint_batches[0])
+                if pool is not None:
+                    psi_pool_steps(ninja, psi, opt_psi, pool, jc.psi_steps - 1, pool_g)
             t3 = time.perf_counter()
             parts["theta_step"] += t1 - t
             parts["phi_steps"] += t2 - t1
@@ -313,6 +320,7 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     return {"amp": str(amp).replace("torch.", "") if amp else "fp32", "batch": cfg.attack.batch, "map_size": s,
             "joint_image_batch": jc.image_batch, "joint_patch_batch": jc.patch_batch, "joint_phi_steps": jc.phi_steps,
             "attacker_images_per_s": att, "joint_images_per_s": joint, "joint_with_inverse_adversary": psi is not None,
+            "joint_psi_steps": jc.psi_steps if psi is not None else 0,
             "joint_theta_step_amp": theta_amp is not None, "joint_step_s": joint_step_s, "joint_step_share": share,
             # the cpu preset's stage 3 at this rate: epochs × steps_per_epoch joint steps
             "stage3_estimate_s": joint_step_s * jc.epochs * jc.steps_per_epoch,
@@ -408,7 +416,8 @@ def format_report(res: dict[str, Any]) -> str:
         lines += ["", f"training ({t['amp']}, batch {t['batch']}, {t['map_size']}² maps):",
                   f"  attacker step {a['per_s']:.1f} images/s [{a['per_s_min']:.1f}–{a['per_s_max']:.1f}]",
                   f"  joint step    {j['per_s']:.1f} images/s [{j['per_s_min']:.1f}–{j['per_s_max']:.1f}]"
-                  + (" (with Ψ's step)" if t.get("joint_with_inverse_adversary") else "")
+                  + (f" (with {t.get('joint_psi_steps', 1)} Ψ-step{'s' if t.get('joint_psi_steps', 1) > 1 else ''})"
+                     if t.get("joint_with_inverse_adversary") else "")
                   + (" (utility projection)" if t.get("joint_utility_projection") else "")
                   + (" (the Θ-step's pass through Φ in fp32)"
                      if t["amp"] != "fp32" and t.get("joint_theta_step_amp") is False else "")]
