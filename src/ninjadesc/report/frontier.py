@@ -27,8 +27,8 @@ def frontier_points(results: dict[str, Any], label: str | None = None) -> list[d
     """One point per NinjaDesc λ row and baseline row of a bench's results: ``{label, kind
     ('ninjadesc' | 'subspace' | 'noise'), mma3_pct (MMA@3, % of raw), worst (gap closed %, worst case),
     worst_ci, worst_attack, direct (gap closed %, direct attack), direct_ci, faces ((found, of) or
-    None)}``; rows without utility or a worst case are left out. ``label`` names the bench's NinjaDesc rows (default: the
-    benched model, or base and λ)."""
+    None)}``; rows without utility or a worst case are left out. ``label`` names the bench's
+    NinjaDesc rows (default: the benched model, or base and λ)."""
     pts = []
     for base, b in results["bases"].items():
         for key, x in b["rows"].items():
@@ -46,8 +46,8 @@ def frontier_points(results: dict[str, Any], label: str | None = None) -> list[d
             wc = x["worst_case"]
             pts.append({"label": name, "kind": "subspace" if sub else "noise" if noisy else "ninjadesc",
                         "faces": _faces_found(results, base, key), "mma3_pct": 100.0 + x["mma@3_change_pct"],
-                        "worst": wc["gap_closed"], "worst_ci": wc.get("ci"), "worst_attack": wc.get("attack"), "direct": x.get("gap_closed_pct"),
-                        "direct_ci": x.get("gap_closed_ci_pct")})
+                        "worst": wc["gap_closed"], "worst_ci": wc.get("ci"), "worst_attack": wc.get("attack"),
+                        "direct": x.get("gap_closed_pct"), "direct_ci": x.get("gap_closed_ci_pct")})
     return pts
 
 
