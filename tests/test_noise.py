@@ -79,3 +79,50 @@ def test_utility_of_noisy_sift_falls_with_the_noise(sequences, tmp_path):
     mma = {x["descriptor"]: x["mma"]["3"] for x in runs}
     assert set(mma) == {"raw:sift", "noise:0.3:raw:sift", "noise:2:raw:sift"}, mma
     assert mma["raw:sift"] >= mma["noise:0.3:raw:sift"] > mma["noise:2:raw:sift"]
+
+
+def test_the_noise_is_differentiable_with_its_draws_held_fixed():
+    """``add_noise`` passes gradients to ``x`` (so NinjaNet can be trained through it) with the draws a
+    function of the values alone: the same numbers as the formula in float64, and the formula's
+    gradient with ``n`` held constant (autograd of an independent float64 computation)."""
+    x = unit_rows(20).requires_grad_(True)
+    y = add_noise(x, 0.4)
+    xd = x.detach().double()
+    n = torch.from_numpy(hashed_normal(row_hash(xd.numpy()), 128))
+    want = xd + 0.4 * n / np.sqrt(128)
+    want = (want / want.norm(dim=1, keepdim=True)).float()
+    assert torch.allclose(y, want, atol=1e-6)
+    w = torch.randn(20, 128, generator=torch.Generator().manual_seed(1))
+    (y * w).sum().backward()
+    def formula(t):  # the noise's formula in float64, n a constant
+        norm = t.norm(dim=1, keepdim=True)
+        z = t + 0.4 * norm * n / np.sqrt(128)
+        return z * norm / z.norm(dim=1, keepdim=True)
+
+    xg = xd.clone().requires_grad_(True)
+    (formula(xg) * w.double()).sum().backward()
+    assert torch.allclose(x.grad.double(), xg.grad, atol=1e-5)
+
+
+def test_a_run_trained_with_noise_is_sent_with_it(tmp_path):
+    """A run whose stage 3 trained through noise (``joint_stage.train_noise``) is its noisy
+    descriptors wherever it is evaluated; ``noise:SIGMA:`` on top of it, and the commands that write
+    NinjaNet's own output (extract, convert, export), are refused with the reason."""
+    from conftest import write_run
+
+    from ninjadesc.config import get_preset
+
+    cfg = get_preset("tiny").with_overrides({"joint_stage.train_noise": 0.3})
+    run = write_run(tmp_path / "run", cfg=cfg)
+    d = resolve(str(run))
+    x = unit_rows(30)
+    assert d.kind == "run" and d.noise == 0.3
+    assert torch.allclose(d.encode(x), add_noise(d.ninjanet.encode(x), 0.3))
+    with pytest.raises(NinjaError, match="already sent with noise"):
+        resolve(f"noise:0.1:{run}")
+    r = CliRunner().invoke(cli, ["export", "--run", str(run), "--out", str(tmp_path / "m.onnx")])
+    assert r.exit_code != 0 and "trained to be sent with noise" in r.output and "export" in r.output
+    assert not (tmp_path / "m.onnx").exists()
+    r = CliRunner().invoke(cli, ["convert", "--run", str(run), "--features", str(tmp_path / "f.h5"),
+                                 "--out", str(tmp_path / "o.h5")])
+    assert r.exit_code != 0 and "trained to be sent with noise" in r.output

@@ -771,3 +771,42 @@ def _crash_at_epoch_end(monkeypatch, fn, n: int = 1) -> None:
     with pytest.raises(KeyboardInterrupt):
         fn()
     monkeypatch.setattr(engine, "barrier", real_barrier)
+
+
+def test_train_noise_puts_the_sent_noise_into_every_term_of_stage_3(data, tmp_path, monkeypatch):
+    """``joint_stage.train_noise`` σ: stage 3's Θ-, Φ- and Ψ-steps and its validation all see
+    NinjaDesc as sent, with its noise (:class:`SentNinja`); the checkpoint holds the NinjaNet alone,
+    the resume settings carry σ (only when set) and a resumed run ends where an uninterrupted one does."""
+    from ninjadesc.features.noise import add_noise
+    from ninjadesc.training.stages import SentNinja, joint_resume_metadata, validate_fpr95
+    from ninjadesc.utils import NinjaError
+
+    torch.manual_seed(0)
+    net = NinjaNet.from_conf(data.cfg.ninja).eval()
+    x = data.train.desc[data.train.valid][:40]
+    with torch.no_grad():
+        assert torch.allclose(SentNinja(net, 0.3)(x), add_noise(net(x), 0.3))
+        assert torch.allclose(SentNinja(net, 0.3).encode(x), add_noise(net.encode(x), 0.3))
+    cfg = data.cfg.with_overrides({"joint_stage.epochs": 2, "joint_stage.steps_per_epoch": 2,
+                                   "joint_stage.inverse_ratio": 1.0, "attack.inverse_mlp_steps": 20,
+                                   "joint_stage.train_noise": 0.3})
+    assert "train_noise" not in joint_resume_metadata(data.cfg) and joint_resume_metadata(cfg)["train_noise"] == 0.3
+
+    def run(c, folder, resume=False):
+        torch.manual_seed(0)
+        n = NinjaNet.from_conf(c.ninja)
+        r = stage_joint(n, build_inversion("unet", 128, c.inversion.widths), 1.0, data.pairs, data.val_pairs,
+                        data.train, data.val, c, folder, DistInfo(), resume=resume, recon=data.recon)
+        return r, n
+
+    clean, n_clean = run(cfg.with_overrides({"joint_stage.train_noise": 0.0}), tmp_path / "clean")
+    noisy, n_noisy = run(cfg, tmp_path / "noisy")
+    assert not _same(_params(n_clean), _params(n_noisy))
+    # validation measured the sent descriptors: the logged FPR95 is the noisy one of the kept Θ
+    assert noisy["history"][-1]["val_fpr95"] == pytest.approx(validate_fpr95(SentNinja(n_noisy, 0.3), data.val_pairs))
+    assert noisy["history"][-1]["val_fpr95"] != pytest.approx(validate_fpr95(n_noisy, data.val_pairs))
+    _crash_at_epoch_end(monkeypatch, lambda: run(cfg, tmp_path / "resumed"))
+    _, n_resumed = run(cfg, tmp_path / "resumed", resume=True)
+    assert _same(_params(n_noisy), _params(n_resumed))
+    with pytest.raises(NinjaError, match="train_noise"):
+        run(cfg.with_overrides({"joint_stage.train_noise": -0.1}), tmp_path / "bad")

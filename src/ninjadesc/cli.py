@@ -183,7 +183,7 @@ def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_i
         from ninjadesc.evaluation.spec import load_run
         from ninjadesc.models.inference import build_encoder
 
-        _, b, net = load_run(run_dir, "cpu", weights)
+        _, b, net = load_run(run_dir, "cpu", weights, what="extract")
         encoder = build_encoder(net, precision)
         attrs = {"ninjanet": _run_label(run_dir), "precision": encoder.precision}
     else:
@@ -209,7 +209,7 @@ def convert(run_dir, features, out, overwrite, weights, precision) -> None:
     from ninjadesc.models.inference import build_encoder
 
     refuse_existing(out, overwrite)
-    _, base, net = load_run(run_dir, "cpu", weights)
+    _, base, net = load_run(run_dir, "cpu", weights, what="convert")
     ff = open_features(features)
     if ff.attrs.get("ninjanet"):
         raise NinjaError(f"{features} already holds NinjaDesc (converted by {ff.attrs['ninjanet']})")
@@ -232,11 +232,12 @@ def convert(run_dir, features, out, overwrite, weights, precision) -> None:
 @OVERWRITE_OPTION
 def export(run_dir, fmt, opset, out, overwrite) -> None:
     """Export a run's NinjaNet (BatchNorms folded, fp32) for runtimes without PyTorch."""
-    from ninjadesc.evaluation.spec import read_run
+    from ninjadesc.evaluation.spec import read_run, refuse_sent_noise
     from ninjadesc.models.inference import ONNX_OPSET, export_onnx
 
     refuse_existing(out, overwrite)
     cfg, net, meta = read_run(run_dir)  # NinjaNet alone: the base descriptor (and its weights) is not needed
+    refuse_sent_noise(cfg, run_dir, "export")
     base_key = meta.get("base") or cfg.base
     s = export_onnx(net.eval(), out, {"base": base_key, "run": Path(_run_label(run_dir)).name,
                                       "ninjadesc_version": __version__,

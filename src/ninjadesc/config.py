@@ -189,6 +189,11 @@ class JointStageConf:
     # the Θ-step's pass through Φ (the adversarial gradient) under ``runtime.amp``; false: in fp32
     # whatever ``runtime.amp`` says (the Φ-steps, stage 2 and the attackers stay under it)
     theta_amp: bool = True
+    # σ of the noise (``noise:SIGMA:SPEC``, :mod:`ninjadesc.features.noise`) the run's descriptors are
+    # sent with, trained for: from stage 3's first step every NinjaDesc that L_util, Φ and Ψ see
+    # carries it, so Θ learns to match through it; the run's descriptor (``RUN`` in attack, utility,
+    # bench) is then the noisy one. 0: none
+    train_noise: float = 0.0
     # which epoch's Θ is kept: ``last`` (consistent with the objective; the paper's FPR95 rule can
     # keep an early, less private epoch) or ``fpr95`` (the paper's rule, for reproductions)
     select: str = "last"

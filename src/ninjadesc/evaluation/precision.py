@@ -93,7 +93,7 @@ def main(cfg: Config, run: str | Path, sequences: list[str | Path], out: str | P
     from ninjadesc.evaluation.spec import load_run
     from ninjadesc.utils import write_json
 
-    run_cfg, base, net = load_run(run, "cpu", weights)
+    run_cfg, base, net = load_run(run, "cpu", weights, what="the precision check")
     seqs = [s for folder in sequences for s in read_sequences(folder)]
     res = {"run": str(run), "sequences": [str(s) for s in sequences],
            **compare_precisions(net, base, seqs, cfg)}

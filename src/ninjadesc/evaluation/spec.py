@@ -226,13 +226,26 @@ def read_run(run: str | Path) -> tuple[Config, NinjaNet, dict[str, str]]:
     return cfg, net, meta
 
 
+def refuse_sent_noise(cfg: Config, run: str | Path, what: str) -> None:
+    """Refuse ``what`` (a command that writes NinjaNet's own output) on a run trained to be sent with
+    noise (``joint_stage.train_noise``): without the noise its descriptors are not the ones it was
+    trained and audited as."""
+    if cfg.joint_stage.train_noise:
+        raise NinjaError(f"{run} was trained to be sent with noise (joint_stage.train_noise = "
+                         f"{cfg.joint_stage.train_noise:g}), which {what} does not add: evaluate it with attack, "
+                         f"utility or bench (they send it with its noise), or use a run trained without noise")
+
+
 def load_run(run: str | Path, device: torch.device | str = "cpu",
-             weights: str | Path | None = None) -> tuple[Config, BaseDescriptor, NinjaNet]:
+             weights: str | Path | None = None, what: str | None = "this command") -> tuple[Config, BaseDescriptor, NinjaNet]:
     """A trained run folder: its config, its base descriptor and its NinjaNet (eval mode).
 
-    Refuses a NinjaNet trained on another base (name or weights) than the one it is paired with.
+    Refuses a NinjaNet trained on another base (name or weights) than the one it is paired with, and
+    (unless ``what`` is None: the caller sends it with its noise) one trained to be sent with noise.
     """
     cfg, net, meta = read_run(run)
+    if what is not None:
+        refuse_sent_noise(cfg, run, what)
     base = build_base(cfg.base, weights if weights is not None else cfg.base_weights, device)
     trained_on = meta.get("base")
     if trained_on and trained_on != base.key:
@@ -268,13 +281,15 @@ def resolve(spec: str, weights: str | Path | None = None, device: torch.device |
     else:
         path = Path(rest if kind == "run" else spec)
     if path.is_dir():
-        _, base, net = load_run(path, device, weights)
+        cfg, base, net = load_run(path, device, weights, what=None)
         enc = None
         if precision is not None:
             from ninjadesc.models.inference import build_encoder
 
             enc = build_encoder(net, precision, device)
-        return Descriptor(spec, "run", base=base, ninjanet=net, run=path, encoder=enc)
+        # a run trained to be sent with noise is its noisy descriptors
+        return Descriptor(spec, "run", base=base, ninjanet=net, run=path, encoder=enc,
+                          noise=cfg.joint_stage.train_noise)
     raise NinjaError(f"cannot understand descriptor {spec!r}: use raw:NAME, kponly:NAME, subspace:NAME, "
                      f"file:PATH.h5, mean-image, pretrained:NAME or a training run folder")
 
@@ -300,6 +315,9 @@ def _noisy(spec: str, weights, device, precision) -> Descriptor:
     """``noise:SIGMA:SPEC``: SPEC resolved, with its descriptors' noise set."""
     value, inner = split_noise(spec)
     d = resolve(inner, weights, device, precision)
+    if d.kind == "run" and d.noise:
+        raise NinjaError(f"{inner} is already sent with noise (trained with joint_stage.train_noise = {d.noise:g}): "
+                         f"give it without noise:SIGMA:")
     if d.kind not in ("raw", "run") or d.noise:
         raise NinjaError(f"noise:SIGMA:SPEC adds noise to descriptors a network computes: SPEC must be raw:NAME, a "
                          f"run folder or pretrained:NAME, got {inner!r}")

@@ -57,16 +57,20 @@ def add_noise(x: torch.Tensor, sigma: float, seed: int = 0) -> torch.Tensor:
     """Descriptors ``x`` ``(N, D)`` with Gaussian noise whose expected norm is ``sigma`` times each
     row's norm (``sigma · ‖x‖ · n / √D``, ``n`` standard normal), rescaled back to the row's norm:
     unit descriptors stay unit, the cosine to the original is about ``1 / √(1 + σ²)``; zero rows
-    (padding) stay zero. Same dtype and device as ``x``."""
+    (padding) stay zero. Same dtype and device as ``x``.
+
+    Differentiable in ``x`` with the draws ``n`` held fixed (they are a function of the values, not
+    of a gradient), so a NinjaNet can be trained through the noise it will be sent with
+    (``joint_stage.train_noise``)."""
     if not (np.isfinite(sigma) and sigma > 0):
         raise NinjaError(f"the noise's sigma must be a positive number, got {sigma}")
     if x.ndim != 2:
         raise NinjaError(f"add_noise takes descriptors (N, D), got shape {tuple(x.shape)}")
     if x.shape[0] == 0:
         return x.clone()
-    xd = x.detach().to("cpu", torch.float64)
-    n = torch.from_numpy(hashed_normal(row_hash(xd.numpy(), seed), x.shape[1]))
+    n = torch.from_numpy(hashed_normal(row_hash(x.detach().to("cpu", torch.float64).numpy(), seed), x.shape[1]))
+    xd = x.to(torch.float64)
     norm = xd.norm(dim=1, keepdim=True)
-    y = xd + sigma * norm * n / np.sqrt(x.shape[1])
+    y = xd + sigma * norm * n.to(x.device) / np.sqrt(x.shape[1])
     y = y * (norm / y.norm(dim=1, keepdim=True).clamp_min(1e-30))
-    return y.to(x.device, x.dtype)
+    return y.to(x.dtype)

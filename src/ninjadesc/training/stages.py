@@ -19,6 +19,9 @@
    projected off L_util's wherever the two conflict (:func:`project_off_utility`) — on every step,
    or with ``joint_stage.projection_floor`` only on steps whose L_util is above it, so that Θ may
    spend matching down to that level and no further.
+   With ``joint_stage.train_noise`` σ every NinjaDesc of stage 3 — in L_util, in the adversaries'
+   terms and in their own steps, in validation — carries the noise it will be sent with
+   (:class:`SentNinja`), so Θ learns to match through it and Φ, Ψ attack what a server receives.
    Adam optimisers, one per network. The last epoch is kept (``joint_stage.select=last``;
    ``fpr95`` is the paper's rule, which ignores privacy); every epoch logs both validation curves —
    FPR95 and the co-trained adversary's SSIM, with L_util and L_recon (and Ψ's error) — so the
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +44,7 @@ from ninjadesc.config import Config
 from ninjadesc.engine import DistInfo, Stage, epoch_batches, grouped_batches, run_stage, unwrap, wrap_ddp
 from ninjadesc.evaluation.image_metrics import batch_metrics, summarise
 from ninjadesc.evaluation.patch_metrics import fpr95, pair_distances
+from ninjadesc.features.noise import add_noise
 from ninjadesc.features.samples import SampleSet
 from ninjadesc.features.sparse import SparseMaps
 from ninjadesc.inverter import InversionBudget, predict, recon_loss_from_config, train_inversion
@@ -74,6 +79,23 @@ class MultiForward(nn.Module):
         rows = sum(x.shape[0] for x in xs[: self.stats_inputs])
         out = self.net(torch.cat(xs), stats_rows=rows)
         return tuple(out.split([x.shape[0] for x in xs]))
+
+
+class SentNinja(nn.Module):
+    """NinjaNet followed by the noise its descriptors are sent with (``joint_stage.train_noise``,
+    :func:`~ninjadesc.features.noise.add_noise`, through which gradients flow): what stage 3's loss
+    terms see. The same parameters, modes and calls (``forward(x, stats_rows)``, ``encode``) as the
+    NinjaNet it wraps; checkpoints hold the NinjaNet alone."""
+
+    def __init__(self, net: NinjaNet, sigma: float):
+        super().__init__()
+        self.net, self.sigma = net, sigma
+
+    def forward(self, x: torch.Tensor, stats_rows: int | None = None) -> torch.Tensor:
+        return add_noise(self.net(x, stats_rows=stats_rows), self.sigma)
+
+    def encode(self, x: torch.Tensor, batch: int = 65536) -> torch.Tensor:
+        return add_noise(self.net.encode(x, batch), self.sigma)
 
 
 def pair_batches(pairs: PairDescriptors, batch: int, cfg: Config, epoch: int, d: DistInfo,
@@ -422,6 +444,8 @@ def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
         joint["theta_amp"] = False
     if jc.psi_steps != 1:
         joint["psi_steps"] = jc.psi_steps
+    if jc.train_noise:
+        joint["train_noise"] = jc.train_noise
     return joint
 
 
@@ -433,9 +457,13 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     dev = d.device
     amp = amp_dtype(cfg.runtime.amp, dev)
     theta_amp = theta_step_amp(cfg, amp)
+    if not (math.isfinite(jc.train_noise) and jc.train_noise >= 0):
+        raise NinjaError(f"joint_stage.train_noise must be 0 (off) or a positive sigma, got {jc.train_noise}")
     ninja.to(dev)
     phi.to(dev)
-    theta = wrap_ddp(MultiForward(ninja), d)
+    # what the loss terms see: the descriptors as sent (the checkpoints keep `ninja` itself)
+    sent = SentNinja(ninja, jc.train_noise) if jc.train_noise else ninja
+    theta = wrap_ddp(MultiForward(sent), d)
     phi_fwd = wrap_ddp(phi, d)
     lr = joint_lr(cfg)
     opt_theta = torch.optim.Adam(ninja.parameters(), lr=lr, betas=(0.9, 0.999))
@@ -471,7 +499,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         """Ψ's start: the attack's learned inverse of the current Θ, fitted on every training keypoint."""
         x = train.desc[train.valid]
         with torch.no_grad():
-            enc = ninja.encode(x)
+            enc = sent.encode(x)
         fit_inverse(psi, enc, x, cfg.attack.inverse_mlp_steps, seed, opt_psi)
 
     def train_epoch(epoch: int) -> dict[str, float]:
@@ -489,25 +517,25 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         for i, (pidx, iidxs) in enumerate(bar):
             step = epoch * jc.steps_per_epoch + i
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
-            t = theta_step(ninja, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
+            t = theta_step(sent, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
                            batches[0], recon, size, theta_amp, psi, mu, terms=terms, project=project,
                            floor=jc.projection_floor)
             for key in PROJECTION_LOG:
                 if key in t:
                     tot[key] = tot.get(key, 0.0) + t[key]
-            r = sum(phi_step(ninja, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
+            r = sum(phi_step(sent, phi, phi_fwd, opt_phi, b, recon, size, amp) for b in batches) / k
             if psi is not None:
                 tot["inverse_theta"] += t["inverse_theta"]
-                tot["inverse_psi"] += psi_step(ninja, psi_fwd, opt_psi, batches[0])
+                tot["inverse_psi"] += psi_step(sent, psi_fwd, opt_psi, batches[0])
                 if jc.psi_steps > 1:  # seeded by the step, so a resumed run draws the same batches
-                    psi_pool_steps(ninja, psi_fwd, opt_psi, psi_pool, jc.psi_steps - 1,
+                    psi_pool_steps(sent, psi_fwd, opt_psi, psi_pool, jc.psi_steps - 1,
                                    make_generator(seed, "psi_pool", d.rank, step))
             if jc.phi_reset_every and (step + 1) % jc.phi_reset_every == 0 and step + 1 < jc.epochs * jc.steps_per_epoch:
                 # a fresh Φ, trained on the current Θ before the next Θ-step relies on it
                 reset_adversary(phi, opt_phi, cfg, seed, step)
                 warm = epoch_batches(len(train), jc.image_batch, seed, "phi_warmup", step, d, jc.phi_warmup)
                 for idx in warm:
-                    phi_step(ninja, phi, phi_fwd, opt_phi, {key: v.to(dev) for key, v in train[idx].items()},
+                    phi_step(sent, phi, phi_fwd, opt_phi, {key: v.to(dev) for key, v in train[idx].items()},
                              recon, size, amp)
             tot["util"] += t["util"]
             tot["recon_theta"] += t["recon_theta"]
@@ -517,19 +545,19 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         return {key: v / jc.steps_per_epoch for key, v in tot.items()}
 
     def validate(epoch: int) -> dict[str, float]:
-        f = validate_fpr95(ninja, val_pairs)
-        enc_val = encoded_samples(ninja, val)
+        f = validate_fpr95(sent, val_pairs)
+        enc_val = encoded_samples(sent, val)
         pred = predict(phi, enc_val, cfg.attack.batch, dev, amp)
         m = summarise(batch_metrics(pred, val.images))
         r = batched_recon(recon, pred, val.images, cfg.attack.batch, dev, amp)
-        u = validate_util(ninja, val_pairs, jc.patch_batch, terms)
+        u = validate_util(sent, val_pairs, jc.patch_batch, terms)
         out = {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
         enc = enc_val.desc[enc_val.valid].to(dev)  # Θ′ on val's keypoints, as Φ saw them above
         if psi is not None:
             out["inverse"] = float(inverse_error(psi(enc), val.desc[val.valid].to(dev)))
             out["objective"] -= mu * out["inverse"]
         if jc.probe_every and (epoch + 1) % jc.probe_every == 0:
-            out["probe_inverse"] = probe_inverse(ninja, train, enc, val.desc[val.valid].to(dev), cfg)
+            out["probe_inverse"] = probe_inverse(sent, train, enc, val.desc[val.valid].to(dev), cfg)
         return out
 
     if jc.select not in ("last", "fpr95"):
