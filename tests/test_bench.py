@@ -597,6 +597,16 @@ def test_bench_subspace_baseline_rows(photo_sets, sequences, tmp_path):
     assert not (tmp_path / "d" / "sift").exists()  # refused before the first cell
 
 
+def test_report_names_a_model_trained_and_sent_with_noise():
+    """A λ row whose NinjaNet was trained through its sending noise (``joint_stage.train_noise``, which
+    the summary copies into the row) says so in every table, after any noise added on top."""
+    from ninjadesc.report.bench_report import _label
+
+    assert _label("sift", "lam_10", {"lambda": 10.0}) == "NinjaDesc λ=10"
+    assert _label("sift", "lam_10", {"lambda": 10.0, "train_noise": 0.35}) == \
+        "NinjaDesc λ=10, trained and sent with noise σ = 0.35"
+
+
 def test_bench_noise_baseline_rows(photo_sets, sequences, tmp_path):
     """--baselines noise: rows noise_0.1 / noise_0.25, matched and attacked on the noisy descriptors
     (a fresh attacker and raw's attacker), their worst case over the two, in the table and figure."""

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ninjadesc.bench.cells import MODEL_FILE, attack_folder, lam_name, noise_row, record_floor, subspace_row
+from ninjadesc.config import Config
 from ninjadesc.evaluation.attack import load_attack
 from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean, worst_case_privacy
 from ninjadesc.utils import NinjaError, environment, read_json
@@ -266,6 +267,9 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
         out["model_ninjanet_sha256"] = read_json(claim)["ninjanet_sha256"] if claim.is_file() else None
         if sigma := bench.model_parts()[1]:  # --model noise:SIGMA:…: those weights, sent with noise
             out["model_noise"] = sigma
+    # a NinjaNet trained through the noise it is sent with (joint_stage.train_noise) is benched with it
+    run_cfg = Config.load(bench.model_parts()[0] / "config.yaml") if bench.model is not None else bench.cfg
+    trained = {"train_noise": run_cfg.joint_stage.train_noise} if run_cfg.joint_stage.train_noise else {}
     total = 0.0
     mean_wall = 0.0
     for base, b in per_base.items():
@@ -284,6 +288,7 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                          if r.get("train_seed_runs") else {})
             # the row's own figures: the mean over training seeds; the matrix: the config training seed's
             rows[lam_name(lam)] = {"lambda": lam, **({"model_noise": out["model_noise"]} if "model_noise" in out else {}),
+                                   **trained,
                                    **att, **util, **seeds_row,
                                    **matrix_row(r["attack"][0], r.get("matrix"), raw0, floors0, seed),
                                    "train_wall_s": r["train"].get("wall_s"),
