@@ -599,12 +599,16 @@ def test_bench_subspace_baseline_rows(photo_sets, sequences, tmp_path):
 
 def test_report_names_a_model_trained_and_sent_with_noise():
     """A λ row whose NinjaNet was trained through its sending noise (``joint_stage.train_noise``, which
-    the summary copies into the row) says so in every table, after any noise added on top."""
+    the summary copies into the row) says so in the bench report and the README table."""
     from ninjadesc.report.bench_report import _label
 
     assert _label("sift", "lam_10", {"lambda": 10.0}) == "NinjaDesc λ=10"
     assert _label("sift", "lam_10", {"lambda": 10.0, "train_noise": 0.35}) == \
         "NinjaDesc λ=10, trained and sent with noise σ = 0.35"
+    from ninjadesc.report.tables import _sent_noise
+
+    assert _sent_noise({"train_noise": 0.35}) == ", trained and sent with noise σ = 0.35"
+    assert _sent_noise({"model_noise": 0.15}) == ", sent with noise σ = 0.15" and _sent_noise({}) == ""
 
 
 def test_bench_noise_baseline_rows(photo_sets, sequences, tmp_path):

@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from scipy import stats
 
 from ninjadesc.cli import cli
-from ninjadesc.evaluation.spec import resolve
+from ninjadesc.evaluation.spec import load_run, resolve
 from ninjadesc.features.noise import add_noise, hashed_normal, row_hash
 from ninjadesc.utils import NinjaError
 
@@ -125,4 +125,11 @@ def test_a_run_trained_with_noise_is_sent_with_it(tmp_path):
     assert not (tmp_path / "m.onnx").exists()
     r = CliRunner().invoke(cli, ["convert", "--run", str(run), "--features", str(tmp_path / "f.h5"),
                                  "--out", str(tmp_path / "o.h5")])
-    assert r.exit_code != 0 and "trained to be sent with noise" in r.output
+    assert r.exit_code != 0 and "trained to be sent with noise" in r.output and "convert" in r.output
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    r = CliRunner().invoke(cli, ["extract", "--images", str(photos), "--run", str(run), "--out", str(tmp_path / "e.h5")])
+    assert r.exit_code != 0 and "trained to be sent with noise" in r.output and "extract" in r.output
+    assert not (tmp_path / "o.h5").exists() and not (tmp_path / "e.h5").exists()
+    with pytest.raises(NinjaError, match="trained to be sent with noise"):
+        load_run(run)  # every caller that writes NinjaNet's own output, unless it says it adds the noise

@@ -789,7 +789,7 @@ def test_train_noise_puts_the_sent_noise_into_every_term_of_stage_3(data, tmp_pa
         assert torch.allclose(SentNinja(net, 0.3).encode(x), add_noise(net.encode(x), 0.3))
     cfg = data.cfg.with_overrides({"joint_stage.epochs": 2, "joint_stage.steps_per_epoch": 2,
                                    "joint_stage.inverse_ratio": 1.0, "attack.inverse_mlp_steps": 20,
-                                   "joint_stage.train_noise": 0.3})
+                                   "joint_stage.train_noise": 0.3, "joint_stage.psi_steps": 2})
     assert "train_noise" not in joint_resume_metadata(data.cfg) and joint_resume_metadata(cfg)["train_noise"] == 0.3
 
     def run(c, folder, resume=False):
@@ -800,13 +800,30 @@ def test_train_noise_puts_the_sent_noise_into_every_term_of_stage_3(data, tmp_pa
         return r, n
 
     clean, n_clean = run(cfg.with_overrides({"joint_stage.train_noise": 0.0}), tmp_path / "clean")
-    noisy, n_noisy = run(cfg, tmp_path / "noisy")
+    # every step function and Ψ's first fit get the sent descriptors
+    import ninjadesc.training.stages as stages
+
+    seen, fitted = {}, []
+    for fn in ("theta_step", "phi_step", "psi_step", "psi_pool_steps", "probe_inverse"):
+        real = getattr(stages, fn)
+        monkeypatch.setattr(stages, fn, lambda *a, _f=fn, _r=real, **k: seen.setdefault(_f, set()).add(
+            type(a[0]).__name__) or _r(*a, **k))
+    real_fit = stages.fit_inverse
+    monkeypatch.setattr(stages, "fit_inverse", lambda *a, **k: fitted.append(a[1].clone()) or real_fit(*a, **k))
+    noisy, n_noisy = run(cfg.with_overrides({"joint_stage.probe_every": 2}), tmp_path / "noisy")
+    assert seen == {fn: {"SentNinja"} for fn in ("theta_step", "phi_step", "psi_step", "psi_pool_steps",
+                                                 "probe_inverse")}
+    torch.manual_seed(0)
+    start = NinjaNet.from_conf(cfg.ninja)  # Θ as stage 3 began
+    assert torch.allclose(fitted[0], add_noise(start.encode(data.train.desc[data.train.valid]), 0.3), atol=1e-6)
+    monkeypatch.undo()
     assert not _same(_params(n_clean), _params(n_noisy))
     # validation measured the sent descriptors: the logged FPR95 is the noisy one of the kept Θ
     assert noisy["history"][-1]["val_fpr95"] == pytest.approx(validate_fpr95(SentNinja(n_noisy, 0.3), data.val_pairs))
     assert noisy["history"][-1]["val_fpr95"] != pytest.approx(validate_fpr95(n_noisy, data.val_pairs))
-    _crash_at_epoch_end(monkeypatch, lambda: run(cfg, tmp_path / "resumed"))
-    _, n_resumed = run(cfg, tmp_path / "resumed", resume=True)
+    c = cfg.with_overrides({"joint_stage.probe_every": 2})
+    _crash_at_epoch_end(monkeypatch, lambda: run(c, tmp_path / "resumed"))
+    _, n_resumed = run(c, tmp_path / "resumed", resume=True)
     assert _same(_params(n_noisy), _params(n_resumed))
     with pytest.raises(NinjaError, match="train_noise"):
         run(cfg.with_overrides({"joint_stage.train_noise": -0.1}), tmp_path / "bad")

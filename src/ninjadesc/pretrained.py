@@ -250,6 +250,13 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
     for rel in RUN_FILES:
         if not (run / rel).is_file():
             raise NinjaError(f"{run} lacks {rel}: not a finished run of this version")
+    from ninjadesc.config import Config
+    from ninjadesc.data.images import fingerprint_of
+    from ninjadesc.evaluation.spec import refuse_sent_noise
+
+    cfg = Config.load(run / "config.yaml")
+    # a packaged model is for extract and convert, which cannot send it with its noise
+    refuse_sent_noise(cfg, run, "a packaged model's extract and convert")
     out.mkdir(parents=True, exist_ok=True)
     for rel in RUN_FILES:
         shutil.copy2(run / rel, out / rel)
@@ -268,10 +275,6 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
         write_json(dst / "attacker.json", info)
         attackers[row] = info
     photos = read_json(run / "photos.json")
-    from ninjadesc.config import Config
-    from ninjadesc.data.images import fingerprint_of
-
-    cfg = Config.load(run / "config.yaml")
     figures = bench_figures(res, base, lam)
     train = photos.get("train") or {}
     card = {

@@ -2,7 +2,8 @@
 
 A residual NinjaNet is ``y = normalise(x + g · f(x))`` (``ninja.residual``). Softening it by a
 strength ``t`` writes a new run folder whose NinjaNet is ``normalise(x + t·g · f(x))``: ``t = 1`` is
-the run itself, ``t = 0`` the base descriptor. In between, matching utility and the image leak both
+the run itself, ``t = 0`` the base descriptor (sent with the run's noise, if it was trained with
+``joint_stage.train_noise``: the new folder keeps its config). In between, matching utility and the image leak both
 move towards the base's; by how much is for ``ninjadesc utility`` and a fresh ``ninjadesc attack`` on
 the new folder to measure (docs/frontier.md, section 2) — the strength is a dial, not a privacy claim.
 

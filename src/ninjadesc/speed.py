@@ -242,7 +242,8 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     from ninjadesc.models.inversion import build_inversion, invert
     from ninjadesc.models.ninjanet import NinjaNet
     from ninjadesc.training.stages import (MultiForward, inverse_weight, joint_inverse, joint_lr, phi_step,
-                                           psi_pool_steps, psi_step, theta_step, theta_step_amp, utility_terms)
+                                           psi_pool_steps, psi_step, sent_descriptors, theta_step, theta_step_amp,
+                                           utility_terms)
 
     dev = torch.device("cpu")
     amp = amp_dtype(cfg.runtime.amp, dev)
@@ -287,24 +288,25 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     pa = torch.nn.functional.normalize(torch.randn(jc.patch_batch, cfg.ninja.dim), dim=1)
     pp = torch.nn.functional.normalize(pa + 0.2 * torch.randn_like(pa), dim=1)
     joint_batches = [maps(jc.image_batch) for _ in range(jc.phi_steps)]
-    theta = MultiForward(ninja)
+    sent = sent_descriptors(ninja, cfg)  # under joint_stage.train_noise, the noise's cost is the step's
+    theta = MultiForward(sent)
     last: dict[str, float] = {}
     parts = {"theta_step": 0.0, "phi_steps": 0.0, "psi_step": 0.0}  # seconds, over every timed call (psi: all k)
 
     def joint_steps():
         for _ in range(steps):
             t = time.perf_counter()
-            last.update(theta_step(ninja, theta, phi, opt_t, lam, pa, pp, joint_batches[0], recon, s, theta_amp,
+            last.update(theta_step(sent, theta, phi, opt_t, lam, pa, pp, joint_batches[0], recon, s, theta_amp,
                                    psi, mu, terms=terms, project=bool(jc.utility_projection),
                                    floor=jc.projection_floor))
             t1 = time.perf_counter()
             for b in joint_batches:
-                phi_step(ninja, phi, phi, opt_phi, b, recon, s, amp)
+                phi_step(sent, phi, phi, opt_phi, b, recon, s, amp)
             t2 = time.perf_counter()
             if psi is not None:
-                psi_step(ninja, psi, opt_psi, joint_batches[0])
+                psi_step(sent, psi, opt_psi, joint_batches[0])
                 if pool is not None:
-                    psi_pool_steps(ninja, psi, opt_psi, pool, jc.psi_steps - 1, pool_g)
+                    psi_pool_steps(sent, psi, opt_psi, pool, jc.psi_steps - 1, pool_g)
             t3 = time.perf_counter()
             parts["theta_step"] += t1 - t
             parts["phi_steps"] += t2 - t1

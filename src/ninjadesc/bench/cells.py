@@ -104,8 +104,10 @@ def default_lams(cfg: Config) -> list[float]:
 
 def lam_config(cfg: Config, lam: float) -> Config:
     """A λ cell's config. λ = 0 is stage 1 alone: a joint stage without the adversary's term
-    would only continue stage 1 at a lower rate, at the cost of a full joint stage."""
-    return cfg.with_overrides({"joint_stage.lam": lam, **({"joint_stage.epochs": 0} if lam == 0 else {})})
+    would only continue stage 1 at a lower rate, at the cost of a full joint stage; and without a
+    joint stage nothing was trained through ``joint_stage.train_noise``, so it is sent without it."""
+    alone = {"joint_stage.epochs": 0, "joint_stage.train_noise": 0.0} if lam == 0 else {}
+    return cfg.with_overrides({"joint_stage.lam": lam, **alone})
 
 
 def stale_reason(folder: Path, metrics: dict[str, Any], cfg: Config, sections: tuple[str, ...],

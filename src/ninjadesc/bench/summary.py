@@ -12,7 +12,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ninjadesc.bench.cells import MODEL_FILE, attack_folder, lam_name, noise_row, record_floor, subspace_row
+from ninjadesc.bench.cells import (MODEL_FILE, attack_folder, lam_config, lam_name, noise_row, record_floor,
+                                   subspace_row)
 from ninjadesc.config import Config
 from ninjadesc.evaluation.attack import load_attack
 from ninjadesc.evaluation.stats import mean_ci, paired_diff, paired_privacy, seed_mean, worst_case_privacy
@@ -268,8 +269,7 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
         if sigma := bench.model_parts()[1]:  # --model noise:SIGMA:…: those weights, sent with noise
             out["model_noise"] = sigma
     # a NinjaNet trained through the noise it is sent with (joint_stage.train_noise) is benched with it
-    run_cfg = Config.load(bench.model_parts()[0] / "config.yaml") if bench.model is not None else bench.cfg
-    trained = {"train_noise": run_cfg.joint_stage.train_noise} if run_cfg.joint_stage.train_noise else {}
+    model_cfg = Config.load(bench.model_parts()[0] / "config.yaml") if bench.model is not None else None
     total = 0.0
     mean_wall = 0.0
     for base, b in per_base.items():
@@ -284,6 +284,8 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                 "kponly": attack_row(b["kponly"]["attack"]), "mean-image": attack_row(b["mean-image"]["attack"])}
         for lam, r in b["lams"].items():
             att, util = attack_row(r["attack"]), utility_row(r["utility"], raw_u)
+            sigma = (model_cfg or lam_config(bench.cfg, lam)).joint_stage.train_noise
+            trained = {"train_noise": sigma} if sigma else {}
             seeds_row = (train_seed_row(att, util, r["train_seed_runs"], raw_u, bench.train_seeds)
                          if r.get("train_seed_runs") else {})
             # the row's own figures: the mean over training seeds; the matrix: the config training seed's

@@ -21,6 +21,7 @@ import torch
 from ninjadesc.utils import NinjaError
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+CHUNK = 65536  # rows per pass of add_noise
 
 
 def _mix(h: np.ndarray) -> np.ndarray:
@@ -59,15 +60,18 @@ def add_noise(x: torch.Tensor, sigma: float, seed: int = 0) -> torch.Tensor:
     unit descriptors stay unit, the cosine to the original is about ``1 / √(1 + σ²)``; zero rows
     (padding) stay zero. Same dtype and device as ``x``.
 
-    Differentiable in ``x`` with the draws ``n`` held fixed (they are a function of the values, not
-    of a gradient), so a NinjaNet can be trained through the noise it will be sent with
-    (``joint_stage.train_noise``)."""
+    Differentiable in ``x``: ``n`` is drawn from the detached values, so autograd treats it as a
+    constant (a reparameterised sample) and a NinjaNet can be trained through the noise it will be
+    sent with (``joint_stage.train_noise``). Rows are processed in chunks of ``CHUNK`` (the draws
+    are per row, so chunking does not change them)."""
     if not (np.isfinite(sigma) and sigma > 0):
         raise NinjaError(f"the noise's sigma must be a positive number, got {sigma}")
     if x.ndim != 2:
         raise NinjaError(f"add_noise takes descriptors (N, D), got shape {tuple(x.shape)}")
     if x.shape[0] == 0:
         return x.clone()
+    if x.shape[0] > CHUNK:  # the hash's float64 and uint64 copies of a whole training set would not be small
+        return torch.cat([add_noise(x[i:i + CHUNK], sigma, seed) for i in range(0, x.shape[0], CHUNK)])
     n = torch.from_numpy(hashed_normal(row_hash(x.detach().to("cpu", torch.float64).numpy(), seed), x.shape[1]))
     xd = x.to(torch.float64)
     norm = xd.norm(dim=1, keepdim=True)

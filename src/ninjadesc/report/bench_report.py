@@ -45,8 +45,8 @@ def _label(base: str, key: str, x: dict[str, Any]) -> str:
     if key in ("kponly", "mean-image"):
         return {"kponly": "keypoints only", "mean-image": "mean image"}[key]
     noise = f" + noise, σ = {x['model_noise']:g}" if x.get("model_noise") else ""
-    if x.get("train_noise"):
-        noise += f", trained and sent with noise σ = {x['train_noise']:g}"
+    if x.get("train_noise"):  # never with model_noise: such a run refuses noise:SIGMA: on top
+        noise = f", trained and sent with noise σ = {x['train_noise']:g}"
     return f"NinjaDesc λ={x['lambda']:g}{noise}"
 
 

@@ -43,6 +43,8 @@ def frontier_points(results: dict[str, Any], label: str | None = None) -> list[d
                 name = label or f"{results['model']} (λ = {x['lambda']:g})"
             else:
                 name = f"{label or base} λ = {x['lambda']:g}"
+            if x.get("train_noise") and not label:
+                name += f", trained with noise σ = {x['train_noise']:g}"
             wc = x["worst_case"]
             pts.append({"label": name, "kind": "subspace" if sub else "noise" if noisy else "ninjadesc",
                         "faces": _faces_found(results, base, key), "mma3_pct": 100.0 + x["mma@3_change_pct"],

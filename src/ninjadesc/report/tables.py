@@ -66,7 +66,7 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
              "MMA@3, % of raw | FPR95 % |", "|---|---|---|---|---|---|",
              f"| raw {name} | {raw['ssim']:.3f}{_ci(raw.get('ssim_ci'), '{:.3f}')} | 0 % | 0 % | 100 %"
              f"{'' if raw_mma is None else f' ({100 * raw_mma:.1f})'} | {_pct(_x100(raw.get('fpr95')), '{:.1f}')} |",
-             f"| **NinjaDesc, {_model_name(results.get('model'))}(λ = {lam:g})** | **{ninja['ssim']:.3f}**{_ci(ninja.get('ssim_ci'), '{:.3f}')} "
+             f"| **NinjaDesc, {_model_name(results.get('model'))}(λ = {lam:g}{_sent_noise(ninja)})** | **{ninja['ssim']:.3f}**{_ci(ninja.get('ssim_ci'), '{:.3f}')} "
              f"| **{_pct(ninja.get('gap_closed_pct'))} %**{_ci(ninja.get('gap_closed_ci_pct'), '{:.0f}')} "
              f"| **{_pct(wc.get('gap_closed'))} %**{_ci(wc.get('ci'), '{:.0f}')}"
              f"{worst_attack} "
@@ -160,6 +160,13 @@ def _against_baseline(ninja: dict[str, Any], x: dict[str, Any]) -> str:
     more = "NinjaDesc hides more and matches" if wn > wx else f"{who} {hide} more and {'match' if plural else 'matches'}"
     return (f"Against {who} neither is ahead on both axes: {more} less "
             f"({figures}){tie}; at matched utility it takes a NinjaDesc point of that MMA@3 to tell.")
+
+
+def _sent_noise(row: dict[str, Any]) -> str:
+    """A NinjaDesc row's noise: trained and sent with it (``joint_stage.train_noise``) or added on send."""
+    if row.get("train_noise"):
+        return f", trained and sent with noise σ = {row['train_noise']:g}"
+    return f", sent with noise σ = {row['model_noise']:g}" if row.get("model_noise") else ""
 
 
 def _model_name(model: str | None) -> str:

@@ -68,7 +68,7 @@ class MultiForward(nn.Module):
     from the first ``stats_inputs`` inputs (the anchors and positives), and the running statistics
     that eval mode (deployment) uses are updated once per step from them — never from whichever
     batch came last. So the image keypoints of a Θ-step do not shift the deployed normalisation,
-    and a λ = 0 step is exactly a stage-1 step."""
+    and a λ = 0 step is exactly a stage-1 step (without ``joint_stage.train_noise``)."""
 
     def __init__(self, net: nn.Module, stats_inputs: int = 2):
         super().__init__()
@@ -98,10 +98,26 @@ class SentNinja(nn.Module):
         return add_noise(self.net.encode(x, batch), self.sigma)
 
 
+def train_noise(cfg: Config) -> float:
+    """``joint_stage.train_noise``, checked: 0 (off) or a positive σ."""
+    sigma = cfg.joint_stage.train_noise
+    if not (math.isfinite(sigma) and sigma >= 0):
+        raise NinjaError(f"joint_stage.train_noise must be 0 (off) or a positive sigma, got {sigma}")
+    return sigma
+
+
+def sent_descriptors(ninja: NinjaNet, cfg: Config) -> nn.Module:
+    """What stage 3's loss terms see: ``ninja`` itself, or under ``joint_stage.train_noise`` its
+    descriptors as sent (:class:`SentNinja`)."""
+    sigma = train_noise(cfg)
+    return SentNinja(ninja, sigma) if sigma else ninja
+
+
 def pair_batches(pairs: PairDescriptors, batch: int, cfg: Config, epoch: int, d: DistInfo,
                  n_steps: int | None = None):
     """The patch-pair batches of an epoch: random (``pairs.group_size=0``) or made of chunks cut
-    from one photo each. Stage 1 and stage 3 draw from the same stream, so λ = 0 replays stage 1."""
+    from one photo each. Stage 1 and stage 3 draw from the same stream, so λ = 0 replays stage 1
+    (without ``joint_stage.train_noise``)."""
     gs = cfg.pairs.group_size
     if gs and any(kind == "phototour" for kind, _ in pair_sources(cfg)):
         # a PhotoTour group is one 3D point: a chunk of it would hold only matching patches
@@ -248,7 +264,7 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);
     Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves the adversaries' weights'
     gradients alone. A term whose weight is 0 is skipped, so with λ = μ = 0 the step is exactly a
-    stage-1 step.
+    stage-1 step (``ninja`` and ``theta`` without :class:`SentNinja`'s noise).
     """
     dev = a.device
     ninja.train()
@@ -457,12 +473,9 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
     dev = d.device
     amp = amp_dtype(cfg.runtime.amp, dev)
     theta_amp = theta_step_amp(cfg, amp)
-    if not (math.isfinite(jc.train_noise) and jc.train_noise >= 0):
-        raise NinjaError(f"joint_stage.train_noise must be 0 (off) or a positive sigma, got {jc.train_noise}")
     ninja.to(dev)
     phi.to(dev)
-    # what the loss terms see: the descriptors as sent (the checkpoints keep `ninja` itself)
-    sent = SentNinja(ninja, jc.train_noise) if jc.train_noise else ninja
+    sent = sent_descriptors(ninja, cfg)  # what the loss terms see; the checkpoints keep `ninja` itself
     theta = wrap_ddp(MultiForward(sent), d)
     phi_fwd = wrap_ddp(phi, d)
     lr = joint_lr(cfg)

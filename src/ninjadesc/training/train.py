@@ -36,7 +36,8 @@ from ninjadesc.features.samples import SampleSet, prepare_samples
 from ninjadesc.losses import ReconstructionLoss
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, utility_pairs
-from ninjadesc.training.stages import joint_inversion, stage_inversion, stage_joint, stage_utility, utility_terms
+from ninjadesc.training.stages import (joint_inversion, stage_inversion, stage_joint, stage_utility, train_noise,
+                                       utility_terms)
 from ninjadesc.utils import NinjaError, environment, read_json, seed_everything, write_json
 
 log = logging.getLogger("ninjadesc")
@@ -61,6 +62,7 @@ def prepare(cfg: Config, train_images: ImageSet, val_images: ImageSet, d: DistIn
             cache_dir: str | Path | None = None, skip_bad: bool = False) -> TrainData:
     t0 = time.perf_counter()
     utility_terms(cfg)  # bad L_util settings are refused before minutes of preparation
+    train_noise(cfg)
     seed_everything(cfg.runtime.seed)
     base = build_base(cfg.base, cfg.base_weights, "cpu")
     pairs, val_pairs = utility_pairs(cfg, base, train_images, val_images, cache_dir, skip_bad)
