@@ -680,6 +680,30 @@ def test_bench_a_model_sent_with_noise(photo_sets, sequences, tmp_path):
     assert "model_noise" not in json.loads((out / "results.json").read_text())
 
 
+def test_bench_a_model_trained_through_its_noise(photo_sets, sequences, tmp_path):
+    """--model RUN of a run trained with ``joint_stage.train_noise``: its row is benched as sent, with
+    the noise, and says so in results.json and the tables; a bench's own λ = 0 row (stage 1 alone,
+    never trained through the noise) is sent without it."""
+    from ninjadesc.bench.cells import lam_config
+    from ninjadesc.config import get_preset
+    from ninjadesc.report.tables import results_table
+
+    from conftest import bench_args, write_run
+
+    cfg = get_preset("tiny").with_overrides({"joint_stage.train_noise": 0.3})
+    assert lam_config(cfg, 0.0).joint_stage.train_noise == 0 and lam_config(cfg, 10.0).joint_stage.train_noise == 0.3
+    run = write_run(tmp_path / "run", cfg=cfg)
+    out = tmp_path / "b"
+    r = CliRunner().invoke(cli, bench_args(photo_sets, sequences, out, "--model", str(run), "--preset", "tiny"))
+    assert r.exit_code == 0, r.output
+    res = json.loads((out / "results.json").read_text())
+    lam = res["lams"][0]
+    row = res["bases"]["sift"]["rows"][f"lam_{lam:g}"]
+    assert row["train_noise"] == 0.3 and "model_noise" not in row
+    assert "trained and sent with noise σ = 0.3" in results_table(res)
+    assert f"NinjaDesc λ={lam:g}, trained and sent with noise σ = 0.3" in (out / "report.md").read_text()
+
+
 def test_bench_a_trained_model_without_training(photo_sets, sequences, tmp_path):
     """--model pretrained:sift: the packaged NinjaNet is its λ's row beside raw and the floor; nothing is
     trained, a rerun reuses every cell, and the row's cells are redone for another NinjaNet."""
