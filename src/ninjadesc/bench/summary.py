@@ -263,13 +263,14 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
                            "images": {k: len(v) for k, v in bench.images.items()},
                            "sequences": ", ".join(map(str, bench.sequences)), "config": bench.cfg.to_dict(),
                            "baselines": bench.baselines, "model": bench.model}
+    model_cfg = None  # --model's run config: a NinjaNet trained through its noise is benched with it
     if bench.model is not None:  # which weights the name stood for (a packaged model's card checks it)
         claim = bench.run_dir(bench.bases[0], bench.lams[0]) / MODEL_FILE
         out["model_ninjanet_sha256"] = read_json(claim)["ninjanet_sha256"] if claim.is_file() else None
-        if sigma := bench.model_parts()[1]:  # --model noise:SIGMA:…: those weights, sent with noise
+        folder, sigma = bench.model_parts()
+        if sigma:  # --model noise:SIGMA:…: those weights, sent with noise
             out["model_noise"] = sigma
-    # a NinjaNet trained through the noise it is sent with (joint_stage.train_noise) is benched with it
-    model_cfg = Config.load(bench.model_parts()[0] / "config.yaml") if bench.model is not None else None
+        model_cfg = Config.load(folder / "config.yaml")
     total = 0.0
     mean_wall = 0.0
     for base, b in per_base.items():

@@ -15,6 +15,7 @@ import yaml  # noqa: E402
 
 from ninjadesc.plots import embed_png  # noqa: E402
 from ninjadesc.report.attacks import comparison_grid  # noqa: E402
+from ninjadesc.report.tables import trained_noise  # noqa: E402
 from ninjadesc.utils import write_json  # noqa: E402
 
 
@@ -46,7 +47,7 @@ def _label(base: str, key: str, x: dict[str, Any]) -> str:
         return {"kponly": "keypoints only", "mean-image": "mean image"}[key]
     noise = f" + noise, σ = {x['model_noise']:g}" if x.get("model_noise") else ""
     if x.get("train_noise"):  # never with model_noise: such a run refuses noise:SIGMA: on top
-        noise = f", trained and sent with noise σ = {x['train_noise']:g}"
+        noise = trained_noise(x)
     return f"NinjaDesc λ={x['lambda']:g}{noise}"
 
 

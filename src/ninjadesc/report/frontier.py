@@ -17,6 +17,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from ninjadesc.report.tables import trained_noise  # noqa: E402
 from ninjadesc.utils import NinjaError, read_json  # noqa: E402
 
 # the goal the figure shades: the worst case's gap closed (%) at MMA@3 (% of raw) at least these
@@ -43,8 +44,8 @@ def frontier_points(results: dict[str, Any], label: str | None = None) -> list[d
                 name = label or f"{results['model']} (λ = {x['lambda']:g})"
             else:
                 name = f"{label or base} λ = {x['lambda']:g}"
-            if x.get("train_noise") and not label:
-                name += f", trained with noise σ = {x['train_noise']:g}"
+            if not label:
+                name += trained_noise(x)
             wc = x["worst_case"]
             pts.append({"label": name, "kind": "subspace" if sub else "noise" if noisy else "ninjadesc",
                         "faces": _faces_found(results, base, key), "mma3_pct": 100.0 + x["mma@3_change_pct"],

@@ -162,10 +162,16 @@ def _against_baseline(ninja: dict[str, Any], x: dict[str, Any]) -> str:
             f"({figures}){tie}; at matched utility it takes a NinjaDesc point of that MMA@3 to tell.")
 
 
+def trained_noise(row: dict[str, Any]) -> str:
+    """The words every table and figure adds to a NinjaDesc row trained through the noise it is sent
+    with (``joint_stage.train_noise``); "" for any other row."""
+    return f", trained and sent with noise σ = {row['train_noise']:g}" if row.get("train_noise") else ""
+
+
 def _sent_noise(row: dict[str, Any]) -> str:
     """A NinjaDesc row's noise: trained and sent with it (``joint_stage.train_noise``) or added on send."""
     if row.get("train_noise"):
-        return f", trained and sent with noise σ = {row['train_noise']:g}"
+        return trained_noise(row)
     return f", sent with noise σ = {row['model_noise']:g}" if row.get("model_noise") else ""
 
 
