@@ -523,6 +523,95 @@ def test_psi_steps_let_psi_keep_up_and_resume_exactly(data, tmp_path, monkeypatc
         run(cfg.with_overrides({"joint_stage.psi_steps": 0}), tmp_path / "bad")
 
 
+def test_inverse_target_image_climbs_the_attack_pipeline(data):
+    """``joint_stage.inverse_target = image``: the Θ-step's Ψ term is the reconstruction loss of a
+    frozen raw-base attacker Φ_b fed Ψ's estimates, and Θ *climbs* it (its sign flipped, the same
+    steps lower it); neither Ψ nor Φ_b moves or gets a gradient."""
+    from ninjadesc.models.inverse import InverseMLP
+    from ninjadesc.models.inversion import apply_inversion
+    from ninjadesc.training.stages import _sparse_maps
+
+    cfg = data.cfg
+    torch.manual_seed(0)
+    ninja, psi = NinjaNet.from_conf(cfg.ninja), InverseMLP(128).eval()
+    phi_b = nn.Sequential(nn.Conv2d(128, 3, 5, padding=2), nn.Sigmoid())  # depends strongly on the descriptors
+    with torch.no_grad():
+        phi_b[0].weight.mul_(30)
+    phi_b.requires_grad_(False)
+    batch = data.train[torch.arange(4)]
+    a, p = data.pairs.a[:64], data.pairs.p[:64]
+    size = cfg.images.size
+
+    def pipeline_now(n):  # L1 of Φ_b ∘ Ψ ∘ Θ as the Θ-step sees Θ (batch statistics, no dropout)
+        n = copy.deepcopy(n).train()
+        for m in n.modules():
+            if isinstance(m, nn.Dropout):
+                m.eval()
+        with torch.no_grad():
+            enc = MultiForward(n)(a, p, batch["desc"][batch["valid"]])[-1]
+            pred = apply_inversion(phi_b, _sparse_maps(psi(enc), batch, size))
+            return float((pred - batch["image"]).abs().mean())
+
+    before, w_psi, w_b = pipeline_now(ninja), _params(psi), _params(phi_b)
+    after, weights = {}, {}
+    for mu in (100.0, -100.0):
+        n = copy.deepcopy(ninja)
+        opt = torch.optim.Adam(n.parameters(), lr=1e-3)
+        for _ in range(10):
+            out = theta_step(n, MultiForward(n), nn.Identity(), opt, 0.0, a, p, batch, ReconstructionLoss(None), size,
+                             psi=psi, mu=mu, phi_base=phi_b)
+        assert out["inverse_theta"] > 0 and out["recon_theta"] == 0.0  # λ = 0: Φ's term skipped
+        after[mu], weights[mu] = pipeline_now(n), _params(n)
+    assert after[100.0] > before + 0.002 and after[-100.0] < before, (before, after)
+    assert _same(w_psi, _params(psi)) and _same(w_b, _params(phi_b))
+    assert all(q.grad is None for q in [*psi.parameters(), *phi_b.parameters()])
+    # the descriptor target (Ψ's own error) moves Θ otherwise
+    n = copy.deepcopy(ninja)
+    opt = torch.optim.Adam(n.parameters(), lr=1e-3)
+    for _ in range(10):
+        theta_step(n, MultiForward(n), nn.Identity(), opt, 0.0, a, p, batch, ReconstructionLoss(None), size,
+                   psi=psi, mu=100.0)
+    assert not _same(_params(n), weights[100.0])
+
+
+def test_joint_stage_with_the_image_target_trains_its_base_attacker_once_and_resumes(data, tmp_path, monkeypatch):
+    """With ``inverse_target = image`` stage 3 first trains Φ_b on the base descriptors (beside
+    ``stage3_joint``, resumable), logs the attack pipeline's validation SSIM and L_recon, and an
+    interrupted stage resumes to the same weights; the setting enters the resume settings only when
+    set, and an unknown target is refused."""
+    from ninjadesc.training.stages import inverse_target, joint_resume_metadata
+
+    cfg = data.cfg.with_overrides({"joint_stage.epochs": 2, "joint_stage.steps_per_epoch": 2,
+                                   "joint_stage.inverse_ratio": 1.0, "attack.inverse_mlp_steps": 20,
+                                   "joint_stage.inverse_target": "image"})
+    assert "inverse_target" not in joint_resume_metadata(data.cfg)
+    assert joint_resume_metadata(cfg)["inverse_target"] == "image"
+
+    def run(folder, resume=False):
+        torch.manual_seed(0)
+        n = NinjaNet.from_conf(cfg.ninja)
+        r = stage_joint(n, build_inversion("unet", 128, cfg.inversion.widths), 1.0, data.pairs, data.val_pairs,
+                        data.train, data.val, cfg, folder / "stage3_joint", DistInfo(), resume=resume,
+                        recon=data.recon)
+        return r, _params(n)
+
+    full, w_full = run(tmp_path / "full")
+    base_dir = tmp_path / "full" / "stage3_base_inversion"
+    assert (base_dir / "best.safetensors").is_file()
+    stage2_steps = cfg.inversion_stage.epochs
+    assert len(json.loads((base_dir / "log.json").read_text())["history"]) == stage2_steps
+    h = full["history"]
+    assert all(0 < r["val_inverse_ssim"] < 1 and r["val_inverse_recon"] > 0 and r["val_inverse"] > 0 for r in h)
+    assert h[-1]["val_objective"] == pytest.approx(h[-1]["val_util"] - h[-1]["val_recon"] - h[-1]["val_inverse_recon"])
+    # killed in stage 3's first epoch (after Φ_b's epochs): Φ_b comes back from its folder
+    _crash_at_epoch_end(monkeypatch, lambda: run(tmp_path / "resumed"), stage2_steps + 1)
+    resumed, w_resumed = run(tmp_path / "resumed", resume=True)
+    assert _same(w_full, w_resumed)
+    assert [r["val_inverse_ssim"] for r in resumed["history"]] == [r["val_inverse_ssim"] for r in h]
+    with pytest.raises(NinjaError, match="inverse_target"):
+        inverse_target(cfg.with_overrides({"joint_stage.inverse_target": "pixels"}))
+
+
 def test_inverse_ratio_is_relative_to_lambda(data, tmp_path, monkeypatch):
     """μ scales with λ: the Θ-step weighs Ψ's error by λ·μ, and λ = 0 trains no Ψ at all (no fit, no Ψ
     in the checkpoint or the logs), so λ stays the one privacy knob."""

@@ -175,6 +175,11 @@ class JointStageConf:
     # training keypoints as the inverse-mlp attack draws them. Θ climbs Ψ's error at every step, so
     # one Ψ-step lets Ψ fall behind a freshly fitted inverse
     psi_steps: int = 1
+    # what Θ climbs of Ψ: ``descriptor``, Ψ's error in the base space (:func:`inverse_error`), or
+    # ``image``, the reconstruction loss of a raw-base attacker (trained once, on the base
+    # descriptors, at stage 3's start) fed Ψ's estimates — the learned-inverse attack's own pipeline,
+    # so Θ hides what the attacker would rebuild rather than any direction of the base space
+    inverse_target: str = "descriptor"
     # every this many epochs a probe: a fresh learned inverse (the inverse-mlp attack's regressor
     # and budget) fitted from scratch to the current Θ; its validation error is logged beside Ψ's
     # (`probe_inverse` against `inverse`), to tell whether the co-trained Ψ keeps up (0: off)

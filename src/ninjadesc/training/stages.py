@@ -14,7 +14,10 @@
    ``L_util − λ · (L_recon + μ · L_inv(image batch; Θ, Ψ))`` — μ is relative to λ, so λ stays the one
    privacy knob and λ = 0 has no adversary at all — and (iii) a Ψ-step minimises ``L_inv`` on the
    Φ-step's keypoints with Θ′ detached. Ψ starts as the attack does: fitted to the Θ that
-   stage 3 starts from, on every training keypoint (``attack.inverse_mlp_steps`` steps).
+   stage 3 starts from, on every training keypoint (``attack.inverse_mlp_steps`` steps). With
+   ``joint_stage.inverse_target = image`` L_inv is instead ``L_recon(image batch; Φ_b ∘ Ψ ∘ Θ)``,
+   Φ_b a raw-base attacker trained once at the stage's start (stage 2's budget, on the base
+   descriptors) and frozen: the learned-inverse attack's own pipeline.
    With ``joint_stage.utility_projection`` the adversaries' share of the Θ-step's gradient is
    projected off L_util's wherever the two conflict (:func:`project_off_utility`) — on every step,
    or with ``joint_stage.projection_floor`` only on steps whose L_util is above it, so that Θ may
@@ -253,13 +256,15 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
                a: torch.Tensor, p: torch.Tensor, batch: dict[str, torch.Tensor], recon: ReconstructionLoss,
                size: int, amp: torch.dtype | None = None, psi: nn.Module | None = None,
                mu: float = 0.0, terms: UtilityTerms | None = None, project: bool = False,
-               floor: float = 0.0) -> dict[str, float]:
+               floor: float = 0.0, phi_base: nn.Module | None = None) -> dict[str, float]:
     """(i) One Θ-step: minimise ``L_util(a, p; Θ) − λ·L_recon(batch; Θ, Φ) − μ·L_inv(batch; Θ, Ψ)``
     with Φ and Ψ frozen. ``lam`` and ``mu`` are the two terms' own weights (:func:`stage_joint`
     passes μ = λ · ``joint_stage.inverse_ratio``); ``terms`` are L_util's settings
     (:func:`utility_terms`, the same as in stage 1). With ``project`` the adversarial terms'
     gradient is projected off L_util's where they conflict (:func:`project_off_utility`), on the
-    steps whose L_util is above ``floor`` (0: on every step).
+    steps whose L_util is above ``floor`` (0: on every step). With ``phi_base`` (a frozen raw-base
+    attacker) Ψ's term is the reconstruction loss of ``phi_base`` fed Ψ's estimates instead of
+    Ψ's error (``joint_stage.inverse_target = image``).
 
     ``theta`` is Θ wrapped for one forward per step (:class:`MultiForward`, DDP when distributed);
     Φ runs in eval mode and ``backward(inputs=Θ's parameters)`` leaves the adversaries' weights'
@@ -287,7 +292,12 @@ def theta_step(ninja: NinjaNet, theta: nn.Module, phi: nn.Module, opt: torch.opt
             out["recon_theta"] = float(r.detach())
         if mu != 0:
             psi.eval()
-            inv = inverse_error(psi(enc), x)
+            est = psi(enc)
+            if phi_base is None:
+                inv = inverse_error(est, x)
+            else:
+                with autocast(dev, amp):
+                    inv, _ = recon(apply_inversion(phi_base, _sparse_maps(est, batch, size)), batch["image"])
             loss = loss - mu * inv
             out["inverse_theta"] = float(inv.detach())
     else:
@@ -410,6 +420,26 @@ def _groups(it, k: int):
             group = []
 
 
+INVERSE_TARGETS = ("descriptor", "image")  # joint_stage.inverse_target
+
+
+def inverse_target(cfg: Config) -> str:
+    """``joint_stage.inverse_target``, checked (``prepare`` calls it before minutes of preparation)."""
+    t = cfg.joint_stage.inverse_target
+    if t not in INVERSE_TARGETS:
+        raise NinjaError(f"unknown joint_stage.inverse_target {t!r}; choose one of {', '.join(INVERSE_TARGETS)}")
+    return t
+
+
+def base_attacker(train: SampleSet, val: SampleSet, cfg: Config, folder: Path, d: DistInfo, resume: bool,
+                  metadata: dict | None, recon: ReconstructionLoss) -> nn.Module:
+    """Φ_b of ``joint_stage.inverse_target = image``: the config's inversion network trained on the
+    base descriptors themselves (stage 2's budget and selection, into ``folder``, resumable), frozen."""
+    phi_b, _ = train_inversion(train, val, cfg, InversionBudget.stage2(cfg), folder, d, cfg.runtime.seed,
+                               "stage3_base_inversion", resume, metadata, recon=recon)
+    return phi_b.eval().requires_grad_(False)
+
+
 def joint_inversion(cfg: Config) -> nn.Module:
     """A fresh Φ of stages 2–3: the config's inversion network on NinjaDesc's ``ninja.output_dim`` channels."""
     return build_inversion(cfg.inversion.arch, cfg.ninja.output_dim, cfg.inversion.widths, cfg.inversion.pretrained,
@@ -462,6 +492,8 @@ def joint_resume_metadata(cfg: Config) -> dict[str, Any]:
         joint["psi_steps"] = jc.psi_steps
     if jc.train_noise:
         joint["train_noise"] = jc.train_noise
+    if inverse_target(cfg) != "descriptor":
+        joint["inverse_target"] = jc.inverse_target
     return joint
 
 
@@ -506,6 +538,10 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR)
         models["psi"], optimizers["psi"] = psi, opt_psi
     psi_fwd = wrap_ddp(psi, d) if psi is not None else None
+    phi_base = None
+    if psi is not None and inverse_target(cfg) == "image":  # beside stage3_joint, so a resume finds it
+        phi_base = base_attacker(train, val, cfg, Path(folder).parent / "stage3_base_inversion", d, resume,
+                                 metadata, recon)
     psi_pool = train.desc[train.valid] if psi is not None and jc.psi_steps > 1 else None
 
     def fit_psi() -> None:
@@ -532,7 +568,7 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
             batches = [{key: v.to(dev) for key, v in train[idx].items()} for idx in iidxs]
             t = theta_step(sent, theta, phi, opt_theta, lam, pairs.a[pidx].to(dev), pairs.p[pidx].to(dev),
                            batches[0], recon, size, theta_amp, psi, mu, terms=terms, project=project,
-                           floor=jc.projection_floor)
+                           floor=jc.projection_floor, phi_base=phi_base)
             for key in PROJECTION_LOG:
                 if key in t:
                     tot[key] = tot.get(key, 0.0) + t[key]
@@ -567,8 +603,15 @@ def stage_joint(ninja: NinjaNet, phi: nn.Module, lam: float, pairs: PairDescript
         out = {"score": f, "fpr95": f, "adversary_ssim": m["ssim"], "util": u, "recon": r, "objective": u - lam * r}
         enc = enc_val.desc[enc_val.valid].to(dev)  # Θ′ on val's keypoints, as Φ saw them above
         if psi is not None:
-            out["inverse"] = float(inverse_error(psi(enc), val.desc[val.valid].to(dev)))
-            out["objective"] -= mu * out["inverse"]
+            est = psi(enc)
+            out["inverse"] = float(inverse_error(est, val.desc[val.valid].to(dev)))
+            if phi_base is None:
+                out["objective"] -= mu * out["inverse"]
+            else:  # the learned-inverse attack as Θ meets it: Φ_b's reconstructions from Ψ's estimates
+                pred_b = predict(phi_base, val.with_desc(est), cfg.attack.batch, dev, amp)
+                out["inverse_ssim"] = summarise(batch_metrics(pred_b, val.images))["ssim"]
+                out["inverse_recon"] = batched_recon(recon, pred_b, val.images, cfg.attack.batch, dev, amp)
+                out["objective"] -= mu * out["inverse_recon"]
         if jc.probe_every and (epoch + 1) % jc.probe_every == 0:
             out["probe_inverse"] = probe_inverse(sent, train, enc, val.desc[val.valid].to(dev), cfg)
         return out

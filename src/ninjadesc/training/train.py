@@ -6,6 +6,7 @@ Run folder layout (every step talks through these files)::
     RUN/stage1_utility/             per-epoch checkpoint (last), best weights, log.json
     RUN/stage2_inversion/           likewise for Φ's initialisation
     RUN/stage3_joint/               likewise for the joint training
+    RUN/stage3_base_inversion/      Φ_b, the raw-base attacker (``joint_stage.inverse_target = image`` only)
     RUN/ninjanet.safetensors        the selected NinjaNet (metadata: base, λ, preset)
     RUN/inversion.safetensors       the co-trained adversary (never used to measure privacy)
     RUN/metrics.json                validation history of every stage, times, settings
@@ -36,8 +37,8 @@ from ninjadesc.features.samples import SampleSet, prepare_samples
 from ninjadesc.losses import ReconstructionLoss
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.training.data import LabelledDescriptors, PairDescriptors, utility_pairs
-from ninjadesc.training.stages import (joint_inversion, stage_inversion, stage_joint, stage_utility, train_noise,
-                                       utility_terms)
+from ninjadesc.training.stages import (inverse_target, joint_inversion, stage_inversion, stage_joint, stage_utility,
+                                       train_noise, utility_terms)
 from ninjadesc.utils import NinjaError, environment, read_json, seed_everything, write_json
 
 log = logging.getLogger("ninjadesc")
@@ -63,6 +64,7 @@ def prepare(cfg: Config, train_images: ImageSet, val_images: ImageSet, d: DistIn
     t0 = time.perf_counter()
     utility_terms(cfg)  # bad L_util settings are refused before minutes of preparation
     train_noise(cfg)
+    inverse_target(cfg)
     seed_everything(cfg.runtime.seed)
     base = build_base(cfg.base, cfg.base_weights, "cpu")
     pairs, val_pairs = utility_pairs(cfg, base, train_images, val_images, cache_dir, skip_bad)
