@@ -50,6 +50,7 @@ def test_package_writes_a_card_with_a_checksum_for_every_file(models):
     assert card["figures"]["attackers"]["raw"]["ssim"] == rows["raw"]["ssim"]
     assert card["figures"]["attackers"]["ninjadesc"]["ssim"] == rows["lam_1"]["ssim"]
     assert card["training"]["photos"] == 6 and card["commands"][0] == res["command"]
+    assert card["recipe"] == "the `tiny` preset's recipe; λ = 1, training seed 0"
     # float16 only where the measured change is within the tolerance, and the change is recorded
     for row in ("raw", "ninjadesc", "kponly"):
         info = json.loads((folder / "attackers" / row / "attacker.json").read_text())
@@ -59,6 +60,18 @@ def test_package_writes_a_card_with_a_checksum_for_every_file(models):
         assert info["stored_as"] == ("float16" if within else "float32")
     r = CliRunner().invoke(cli, ["info"])
     assert r.exit_code == 0 and json.loads(r.output)["pretrained"]["pretrained:tiny"]["base"] == "sift"
+
+
+def test_the_card_names_the_first_training_setting_off_the_preset():
+    from ninjadesc.config import get_preset
+    from ninjadesc.pretrained import recipe
+
+    cpu = get_preset("cpu")
+    assert recipe(cpu.with_overrides({"runtime.amp": "off", "runtime.threads": 1}), 10) == (
+        "the `cpu` preset's recipe; λ = 10, training seed 0")  # runtime settings are not the recipe
+    earlier = cpu.with_overrides({"joint_stage.inverse_ratio": 0.3, "runtime.seed": 1})
+    assert recipe(earlier, 10) == ("the `cpu` preset, except: joint_stage.inverse_ratio is 0.3 there, "
+                                   f"{cpu.joint_stage.inverse_ratio!r} here; λ = 10, training seed 1")
 
 
 def test_a_damaged_file_or_an_unknown_name_is_refused(models, photo_sets, tmp_path, monkeypatch):

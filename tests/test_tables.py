@@ -18,6 +18,24 @@ def test_a_page_without_blocks_or_with_a_missing_source_is_refused_and_left_alon
     assert md.read_text() == text
 
 
+def test_a_label_after_the_source_names_the_ninjadesc_row(tmp_path):
+    """``<!-- results-table: PATH=LABEL -->``: the NinjaDesc row is called LABEL (a bench that trained
+    its row calls it "the default"); the rest of the table is the same."""
+    src = Path(__file__).resolve().parents[1] / "docs" / "results" / "cpu-sift-psi5-mu1.json"
+    md = tmp_path / "page.md"
+    plain, labelled = (f"<!-- results-table: {src}{lab} -->\n<!-- /results-table -->\n"
+                       for lab in ("", "=the default, packaged as `pretrained:sift`"))
+    tables = []
+    for text in (plain, labelled):
+        md.write_text(text)
+        assert update(md) == [text.split(": ", 1)[1].split(" -->")[0]]
+        tables.append(md.read_text().split("\n", 1)[1])
+    assert "**NinjaDesc, `runs/screen_psi5_mu1` (λ = 10)**" in tables[0]
+    assert "**NinjaDesc, the default, packaged as `pretrained:sift` (λ = 10)**" in tables[1]
+    changed = [(a, b) for a, b in zip(tables[0].splitlines(), tables[1].splitlines()) if a != b]
+    assert len(changed) == 1 and changed[0][0].startswith("| **NinjaDesc, ")  # that row's name alone
+
+
 def test_the_readme_and_results_tables_are_those_of_the_checked_in_results():
     """The README's results table and docs/results.md's are written by `ninjadesc tables` from
     docs/results/cpu-sift.json: a figure typed by hand or left stale after a re-run fails here."""

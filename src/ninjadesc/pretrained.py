@@ -279,7 +279,7 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
     train = photos.get("train") or {}
     card = {
         "name": name, "base": base, "lambda": lam, "preset": cfg.preset,
-        "recipe": f"the `{cfg.preset}` preset's default recipe, λ = {lam:g}",
+        "recipe": recipe(cfg, lam),
         "training": {"photos": len(train), "validation_photos": len(photos.get("val") or {}),
                      "fingerprint": fingerprint_of(train),  # = ImageSet.fingerprint() of those photos
                      "licence": licence},
@@ -289,6 +289,18 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
     card["files"] = {str(p.relative_to(out)): sha256(p) for p in sorted(out.rglob("*")) if p.is_file()}
     write_json(out / CARD, card)
     return card
+
+
+def recipe(cfg, lam: float) -> str:
+    """What trained the model, in words: its preset's recipe as the preset now stands, or the first
+    training setting where its run differed (``cfg``: the run's config), with λ and the training seed."""
+    from ninjadesc.config import config_difference, get_preset
+    from ninjadesc.training.train import STAGES12_SECTIONS
+
+    why = config_difference(cfg, get_preset(cfg.preset), (*STAGES12_SECTIONS, "joint_stage"),
+                            ignore=("joint_stage.lam",))
+    what = f"the `{cfg.preset}` preset's recipe" if why is None else f"the `{cfg.preset}` preset, except: {why}"
+    return f"{what}; λ = {lam:g}, training seed {cfg.runtime.seed}"
 
 
 def bench_figures(res: dict[str, Any], base: str, lam: float) -> dict[str, Any]:

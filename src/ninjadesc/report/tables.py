@@ -7,6 +7,8 @@ the Markdown file::
     ... (written by `ninjadesc tables FILE.md`) ...
     <!-- /results-table -->
 
+optionally with ``=LABEL`` naming its NinjaDesc row (``results/cpu-sift.json=the packaged model``).
+
 A worst-case frontier over several benches (:func:`ninjadesc.report.frontier.frontier_table`) names
 its results files separated by ``;``, each optionally with ``=LABEL`` for its NinjaDesc rows::
 
@@ -37,11 +39,12 @@ def _ci(v: list[float] | None, fmt: str) -> str:
     return "" if not v else " [" + ", ".join(fmt.format(x) for x in v) + "]"
 
 
-def results_table(results: dict[str, Any], base: str | None = None) -> str:
+def results_table(results: dict[str, Any], base: str | None = None, label: str | None = None) -> str:
     """The README's results table of one base (the first by default): raw, the default λ and the
     floor — attacker SSIM [95 % CI], the share of the raw→floor gap closed against the direct attack
     and in the worst case over the attacks, MMA@3 as % of raw and FPR95 — then one paragraph stating
-    the budget, the seeds and what the intervals are."""
+    the budget, the seeds and what the intervals are. ``label``: the NinjaDesc row's name (default:
+    the bench's ``--model``, or "the default" for a row it trained)."""
     bases = results["bases"]
     base = base or next(iter(bases))
     if base not in bases:
@@ -66,7 +69,7 @@ def results_table(results: dict[str, Any], base: str | None = None) -> str:
              "MMA@3, % of raw | FPR95 % |", "|---|---|---|---|---|---|",
              f"| raw {name} | {raw['ssim']:.3f}{_ci(raw.get('ssim_ci'), '{:.3f}')} | 0 % | 0 % | 100 %"
              f"{'' if raw_mma is None else f' ({100 * raw_mma:.1f})'} | {_pct(_x100(raw.get('fpr95')), '{:.1f}')} |",
-             f"| **NinjaDesc, {_model_name(results.get('model'))}(λ = {lam:g}{_sent_noise(ninja)})** | **{ninja['ssim']:.3f}**{_ci(ninja.get('ssim_ci'), '{:.3f}')} "
+             f"| **NinjaDesc, {f'{label} ' if label else _model_name(results.get('model'))}(λ = {lam:g}{_sent_noise(ninja)})** | **{ninja['ssim']:.3f}**{_ci(ninja.get('ssim_ci'), '{:.3f}')} "
              f"| **{_pct(ninja.get('gap_closed_pct'))} %**{_ci(ninja.get('gap_closed_ci_pct'), '{:.0f}')} "
              f"| **{_pct(wc.get('gap_closed'))} %**{_ci(wc.get('ci'), '{:.0f}')}"
              f"{worst_attack} "
@@ -228,7 +231,8 @@ def update(md: str | Path, check: bool = False) -> list[str]:
             entries = [e.partition("=") for e in m["src"].split(";") if e.strip()]
             body = frontier_table(collect([source(f) for f, _, _ in entries], [lab.strip() or None for _, _, lab in entries]))
         else:
-            body = results_table(read_json(source(m["src"])))
+            name, _, label = m["src"].partition("=")
+            body = results_table(read_json(source(name)), label=label.strip() or None)
         if body != m["body"]:
             changed.append(m["src"].strip())
         return m[1] + body + m[5]
