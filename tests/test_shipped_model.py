@@ -12,8 +12,8 @@ from ninjadesc import pretrained
 from ninjadesc.cli import cli
 from ninjadesc.features.featurefile import read_features
 
-RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "cpu-sift.json"
-README_BENCH = RESULTS.with_name("cpu-sift-subspace.json")  # a later bench of it, with the converged inverse
+RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results" / "cpu-sift.json"  # the bench that trained it
+README = Path(__file__).resolve().parents[1] / "README.md"
 
 
 @pytest.fixture
@@ -28,19 +28,20 @@ def test_the_shipped_model_is_intact_and_its_card_is_the_readme_bench(shipped):
     assert card["base"] == "sift" and card["preset"] == "cpu" and card["training"]["photos"] == 330
     assert set(card["files"]) >= {"ninjanet.safetensors", "config.yaml",
                                   *(f"attackers/{r}/attacker.safetensors" for r in pretrained.ATTACKER_ROWS)}
-    rows = json.loads(RESULTS.read_text())["bases"]["sift"]["rows"]
+    res = json.loads(RESULTS.read_text())
+    rows = res["bases"]["sift"]["rows"]
     f = card["figures"]
     lam = card["lambda"]
     assert f["attackers"]["raw"]["ssim"] == rows["raw"]["ssim"]
     assert f["attackers"]["ninjadesc"]["ssim"] == rows[f"lam_{lam:g}"]["ssim"]
-    assert f["worst_case"] == rows[f"lam_{lam:g}"]["worst_case"]
+    assert f["worst_case"] == rows[f"lam_{lam:g}"]["worst_case"] and f["worst_case"]["attack"] == "inverse-mlp"
     assert all(0 < a["ssim"] < 1 for a in f["attackers"].values())
-    # its current figures are the README's: the later bench recorded with `ninjadesc card --add-bench`
-    later = json.loads(README_BENCH.read_text())
-    now = pretrained.current_figures(card)
-    assert card["later_benches"][-1]["command"] == later["command"] and later["model"] == "pretrained:sift"
-    assert now["worst_case"] == later["bases"]["sift"]["rows"][f"lam_{lam:g}"]["worst_case"]
-    assert now["worst_case"]["attack"] == "inverse-mlp" and now["worst_case"]["gap_closed"] < f["worst_case"]["gap_closed"]
+    # the bench that trained it ran the converged learned inverse, so its figures are the current ones,
+    # and they are the README's table
+    assert pretrained.current_figures(card) == f
+    assert "<!-- results-table: docs/results/cpu-sift.json=" in README.read_text()
+    # the card says what trained it: the preset's recipe as it stands now
+    assert card["recipe"].startswith("the `cpu` preset's recipe; λ = 10")
     assert sum(p.stat().st_size for p in shipped.rglob("*") if p.is_file()) < 25e6  # the wheel's budget
 
 

@@ -38,7 +38,7 @@ def test_a_label_after_the_source_names_the_ninjadesc_row(tmp_path):
 
 def test_the_readme_and_results_tables_are_those_of_the_checked_in_results():
     """The README's results table and docs/results.md's are written by `ninjadesc tables` from
-    docs/results/cpu-sift.json: a figure typed by hand or left stale after a re-run fails here."""
+    docs/results/: a figure typed by hand or left stale after a re-run fails here."""
     root = Path(__file__).resolve().parents[1]
     for md in (root / "README.md", root / "docs" / "results.md"):
         assert update(md, check=True) == [], f"{md.name} is out of date: run `ninjadesc tables {md.name}`"

@@ -21,6 +21,7 @@ keypoints:
   dog_threshold: 0.001
 ninja:
   dim: 128
+  out_dim: 0
   hidden: 256
   n_blocks: 1
   dropout: 0.1
@@ -82,8 +83,8 @@ joint_stage:
   phi_steps: 1
   phi_reset_every: 0
   phi_warmup: 100
-  inverse_ratio: 0.3
-  psi_steps: 1
+  inverse_ratio: 1.0
+  psi_steps: 5
   probe_every: 0
   utility_projection: true
   projection_floor: 0.5
@@ -104,6 +105,7 @@ attack:
   val_every: 250
   n_figure: 6
   inverse_mlp_steps: 2000
+  inverse_mlp_max_steps: 32000
   oracle_k:
   - 1
   - 2
@@ -155,7 +157,7 @@ subspace:
   recover: density
   recover_k: 16
 runtime:
-  seed: 0
+  seed: 1
   device: auto
-  amp: auto
-  threads: 0
+  amp: 'off'
+  threads: 1
