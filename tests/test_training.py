@@ -80,9 +80,9 @@ def test_theta_step_moves_theta_only_and_phi_step_moves_phi_only(data):
     assert not _same(p1, _params(phi))
 
 
-def _recon_now(ninja, phi, batch, size, a, p):
-    """L_recon through a fixed Φ of Θ as the Θ-step sees it: training-mode BatchNorm with the
-    statistics of the pairs (a, p), no dropout. (Eval mode would measure the running statistics,
+def _recon_now(ninja, phi, batch, size, a, p, psi=None):
+    """L_recon through a fixed Φ (after a fixed Ψ, if given) of Θ as the Θ-step sees it: training-mode
+    BatchNorm with the statistics of the pairs (a, p), no dropout. (Eval mode would measure the running statistics,
     which ten steps leave mostly at their initial values, rather than the step's direction.)"""
     from ninjadesc.models.inversion import apply_inversion
     from ninjadesc.training.stages import _sparse_maps
@@ -93,6 +93,7 @@ def _recon_now(ninja, phi, batch, size, a, p):
             m.eval()
     with torch.no_grad():
         enc = MultiForward(n)(a, p, batch["desc"][batch["valid"]])[-1]
+        enc = enc if psi is None else psi(enc)
         return float((apply_inversion(phi.eval(), _sparse_maps(enc, batch, size)) - batch["image"]).abs().mean())
 
 
@@ -528,8 +529,6 @@ def test_inverse_target_image_climbs_the_attack_pipeline(data):
     frozen raw-base attacker Φ_b fed Ψ's estimates, and Θ *climbs* it (its sign flipped, the same
     steps lower it); neither Ψ nor Φ_b moves or gets a gradient."""
     from ninjadesc.models.inverse import InverseMLP
-    from ninjadesc.models.inversion import apply_inversion
-    from ninjadesc.training.stages import _sparse_maps
 
     cfg = data.cfg
     torch.manual_seed(0)
@@ -542,15 +541,8 @@ def test_inverse_target_image_climbs_the_attack_pipeline(data):
     a, p = data.pairs.a[:64], data.pairs.p[:64]
     size = cfg.images.size
 
-    def pipeline_now(n):  # L1 of Φ_b ∘ Ψ ∘ Θ as the Θ-step sees Θ (batch statistics, no dropout)
-        n = copy.deepcopy(n).train()
-        for m in n.modules():
-            if isinstance(m, nn.Dropout):
-                m.eval()
-        with torch.no_grad():
-            enc = MultiForward(n)(a, p, batch["desc"][batch["valid"]])[-1]
-            pred = apply_inversion(phi_b, _sparse_maps(psi(enc), batch, size))
-            return float((pred - batch["image"]).abs().mean())
+    def pipeline_now(n):  # L1 of Φ_b ∘ Ψ ∘ Θ as the Θ-step sees Θ
+        return _recon_now(n, phi_b, batch, size, a, p, psi)
 
     before, w_psi, w_b = pipeline_now(ninja), _params(psi), _params(phi_b)
     after, weights = {}, {}
