@@ -479,8 +479,8 @@ def tables(files, check) -> None:
         raise SystemExit(1)
 
 
-@cli.command(epilog=example('ninjadesc frontier docs/results/cpu-sift-mu03-subspace.json docs/results/cpu-sift-psi5-mu1.json '
-                            '--label "packaged" --label "μ = 1" --out frontier.png'),
+@cli.command(epilog=example('ninjadesc frontier docs/results/cpu-sift.json docs/results/cpu-sift-mu03-subspace.json '
+                            '--label "packaged" --label "μ = 0.3" --out frontier.png'),
              short_help='One worst-case frontier figure from several benches.')
 @click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False, exists=True))
 @click.option("--label", "labels", multiple=True, help="name of each file's NinjaDesc rows, in order (repeatable)")

@@ -24,9 +24,12 @@ import hashlib
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ninjadesc.utils import NinjaError, read_json, write_json
+
+if TYPE_CHECKING:
+    from ninjadesc.config import Config
 
 PREFIX = "pretrained:"
 CARD = "card.json"
@@ -291,7 +294,7 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
     return card
 
 
-def recipe(cfg, lam: float) -> str:
+def recipe(cfg: Config, lam: float) -> str:
     """What trained the model, in words: its preset's recipe as the preset now stands, or the first
     training setting where its run differed (``cfg``: the run's config), with λ and the training seed."""
     from ninjadesc.config import config_difference, get_preset
