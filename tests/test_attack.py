@@ -1,5 +1,6 @@
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -321,6 +322,51 @@ def test_attack_on_a_run_and_a_feature_file_and_the_report(ninja_run, splits, ph
     r = runner.invoke(cli, ["attack-report", str(tmp_path / "kp"), str(tmp_path / "nd"), "--out", str(tmp_path / "rep")])
     assert r.exit_code == 0, r.output
     assert "kponly:sift" in r.output and (tmp_path / "rep" / "attacks.png").is_file()
+    # with raw's attacker and the floor: each attack's gap closed and the run's worst case, as bench computes them
+    r = runner.invoke(cli, ["attack", *common, "--descriptor", "raw:sift", "--out", str(tmp_path / "raw")])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(cli, ["attack", *common, "--descriptor", str(ninja_run), "--mode", "inverse-mlp", "--raw-attack",
+                            str(tmp_path / "raw"), "--out", str(tmp_path / "inv")])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(cli, ["attack-report", str(tmp_path / "nd"), str(tmp_path / "inv"), "--raw", str(tmp_path / "raw"),
+                            "--floor", str(tmp_path / "kp"), "--reference", str(tmp_path / "nd"), "--out", str(tmp_path / "rep2")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "rep2" / "attacks.json").read_text())
+    raw_m = json.loads((tmp_path / "raw" / "metrics.json").read_text())["ssim"]
+    assert raw_m > kp["ssim"]  # raw above the floor on these photos (deterministic), so every gap is defined
+    gaps = {a["mode"]: a["gap_closed"]["mean"] for a in rep["attacks"]}
+    for a in rep["attacks"]:
+        assert a["gap_closed"]["mean"] == pytest.approx((raw_m - a["ssim"]) / (raw_m - kp["ssim"]), rel=1e-6)
+    assert rep["attacks"][0]["vs_reference"]["mean"] == 0
+    (w,) = rep["worst_case"]  # the worst case is the attack that closes least
+    assert w["descriptor"] == str(ninja_run) and w["attacks"] == ["direct", "inverse-mlp"]
+    assert w["worst_case"]["gap_closed"] == pytest.approx(min(gaps.values()))
+    assert "worst-case gap closed" in r.output
+    r = runner.invoke(cli, ["attack-report", str(tmp_path / "nd"), "--raw", str(tmp_path / "raw"), "--out", str(tmp_path / "rep3")])
+    assert r.exit_code != 0 and "--floor" in r.output
+
+
+def test_attack_report_privacy_by_hand():
+    """Gap closed, worst case and the paired reference difference on a hand-worked example."""
+    from ninjadesc.report.attacks import privacy
+
+    def row(desc, mode, ssim, seed=0):
+        return {"descriptor": desc, "mode": mode, "seed": seed, "per_image": {"names": ["a", "b", "c"], "ssim": ssim}}
+
+    raw, floor = row("raw:sift", "direct", [0.5, 0.6, 0.7]), row("mean-image", "direct", [0.2, 0.3, 0.4])
+    direct, inverse = row("runs/x", "direct", [0.4, 0.5, 0.3]), row("runs/x", "inverse-mlp", [0.5, 0.5, 0.5])
+    rows = [direct, inverse, raw]
+    worst = privacy(rows, [Path("d"), Path("i"), Path("r")], raw, [floor], reference=direct)
+    # raw 0.6, floor 0.3: direct 0.4 closes (0.6 − 0.4) / 0.3 = 2/3, the inverse 0.5 closes 1/3
+    assert direct["gap_closed"]["mean"] == pytest.approx(2 / 3) and inverse["gap_closed"]["mean"] == pytest.approx(1 / 3)
+    assert raw["gap_closed"]["mean"] == 0
+    assert inverse["vs_reference"]["mean"] == pytest.approx(0.1)
+    (w,) = worst  # raw's own row has no worst case
+    assert w["worst_case"]["attack"] == "inverse-mlp" and w["worst_case"]["gap_closed"] == pytest.approx(1 / 3)
+    lo, hi = w["worst_case"]["ci"]
+    assert lo <= 1 / 3 <= hi
+    with pytest.raises(NinjaError, match="seed 1"):
+        privacy([row("runs/x", "direct", [0.4, 0.5, 0.3], seed=1)], [Path("d")], raw, [floor])
 
 
 def test_uresnet_attacker_tiny(splits, tiny_cfg, tmp_path):

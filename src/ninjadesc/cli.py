@@ -452,14 +452,26 @@ def attack(images_all, split, skip_bad_images, train_images, val_images, test_im
                    + f" (validation error {min(inv['val_error']):.4f} at step {inv['best_step']})")
 
 
-@cli.command("attack-report", epilog=example('ninjadesc attack-report attacks/raw attacks/l10 attacks/kponly --out attacks/side_by_side'), short_help='Lay attack folders side by side: table and grid.')
-@click.argument("folders", nargs=-1, required=True, type=click.Path(file_okay=False))
+@cli.command("attack-report", epilog=example('ninjadesc attack-report attacks/raw attacks/l10 attacks/kponly --out attacks/side_by_side',
+                                             'ninjadesc attack-report att/ninja att/inverse --raw att/raw --floor att/kponly --floor att/mean --out att/report'),
+             short_help='Lay attack folders side by side: table and grid.')
+@click.argument("folders", nargs=-1, required=True, type=click.Path(file_okay=False, exists=True))
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="folder for the table and grid")
-def attack_report(folders, out) -> None:
-    """Lay several attack folders side by side: a table and one PNG grid."""
+@click.option("--raw", "raw", type=click.Path(file_okay=False, exists=True), default=None,
+              help="raw's attacker (the same seed and test photos): adds each attack's share of the raw→floor gap "
+                   "closed and each descriptor's worst case over its attacks")
+@click.option("--floor", "floors", multiple=True, type=click.Path(file_okay=False, exists=True),
+              help="a descriptor-free attack (kponly:BASE, mean-image; repeatable): the gap's floor, the larger mean")
+@click.option("--reference", type=click.Path(file_okay=False, exists=True), default=None,
+              help="an attack folder each row's SSIM is compared with, paired per photo (negative: recovers less)")
+def attack_report(folders, out, raw, floors, reference) -> None:
+    """Lay several attack folders side by side: a table and one PNG grid. With --raw and --floor,
+    each attack's share of the raw→floor SSIM gap closed [95 % paired-bootstrap CI] and each
+    descriptor's worst case over the attacks given (the privacy a user gets), as bench reports them."""
     from ninjadesc.report.attacks import attack_report as report
 
-    click.echo(report([Path(f) for f in folders], Path(out)), nl=False)
+    click.echo(report([Path(f) for f in folders], Path(out), Path(raw) if raw else None,
+                      tuple(Path(f) for f in floors), Path(reference) if reference else None), nl=False)
 
 
 @cli.command(epilog=example('ninjadesc tables README.md docs/results.md', 'ninjadesc tables --check README.md'), short_help='Write marked Markdown tables from results files.')

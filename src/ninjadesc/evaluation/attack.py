@@ -440,6 +440,9 @@ def curve_figure(curve: dict[str, Any], path: Path, label: str) -> None:
 
 
 def load_attack(folder: Path) -> dict[str, Any]:
+    if not (Path(folder) / "metrics.json").is_file():
+        raise NinjaError(f"{folder} holds no finished attack (no metrics.json): run `ninjadesc attack ... --out "
+                         f"{folder}` (add --resume to continue an interrupted one)")
     m = read_json(Path(folder) / "metrics.json")
     if "ssim" not in m:
         raise NinjaError(f"{folder}/metrics.json is not an attack result")
