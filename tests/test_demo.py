@@ -27,6 +27,8 @@ def test_demo_tiny_tells_the_whole_story(tmp_path):
     assert m["gap_raw_minus_kponly"] == pytest.approx(raw - kp)
     if raw > kp:  # the share of the leak NinjaDesc removes, from the per-image records
         assert m["gap_closed"] == pytest.approx((raw - nd) / (raw - kp))
+    else:  # no leak above the floor on these photos: no share to report
+        assert m["gap_closed"] is None
     lo, hi = m["ci"]["gap_raw_minus_kponly"]  # paired bootstrap over the six photos
     assert lo - 1e-9 <= m["gap_raw_minus_kponly"] <= hi + 1e-9 and lo < hi
     if m["ci"]["gap_closed"] is not None:

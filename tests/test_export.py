@@ -1,7 +1,6 @@
 """`ninjadesc export` needs NinjaNet alone, not the base descriptor it was trained on."""
 
 import numpy as np
-import pytest
 import torch
 from click.testing import CliRunner
 
@@ -12,8 +11,8 @@ from ninjadesc.cli import cli
 
 def test_export_needs_no_base_weights(tmp_path):
     """A HardTFeat run whose weight file is not on this machine still exports its NinjaNet."""
-    onnx = pytest.importorskip("onnx")
-    ort = pytest.importorskip("onnxruntime")
+    import onnx  # the test extra installs both
+    import onnxruntime as ort
     from ninjadesc.config import get_preset
     from ninjadesc.models.ninjanet import NinjaNet
 

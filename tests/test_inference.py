@@ -14,7 +14,8 @@ from conftest import write_run
 
 from ninjadesc.cli import cli
 from ninjadesc.features.featurefile import ImageFeatures, read_features, write_features
-from ninjadesc.models.inference import FoldedNinjaNet, auto_path, build_encoder, fold, resolve_precision
+from ninjadesc.models.inference import (FoldedNinjaNet, auto_path, build_encoder, fold, onnxruntime_available,
+                                        resolve_precision)
 from ninjadesc.models.ninjanet import NinjaNet
 from ninjadesc.utils import NinjaError
 
@@ -112,7 +113,7 @@ def reduced_run(tmp_path):
 
 @pytest.mark.parametrize("which", ["run_folder", "cpu_residual_run", "reduced_run"])
 def test_onnx_export_matches_pytorch_under_onnxruntime(which, request, tmp_path, photo_sets):
-    ort = pytest.importorskip("onnxruntime")
+    import onnxruntime as ort  # the test extra installs it
     run_folder = request.getfixturevalue(which)
     import onnx
 
@@ -254,7 +255,8 @@ def test_precision_report(run_folder, sequences, tmp_path):
         assert p["lost_share"] * res["reference_matches"] - p["new_share"] * p["matches"] == pytest.approx(
             res["reference_matches"] - p["matches"], abs=1e-6)  # lost − new = the change in the match count
     assert res["auto"] == auto_path()
-    if "onnxruntime" in res["paths"]:
+    assert ("onnxruntime" in res["paths"]) == onnxruntime_available()  # the test extra installs it
+    if onnxruntime_available():
         assert res["paths"]["onnxruntime"]["max_abs_diff"] <= 1e-5
     assert f"--precision auto runs {res['auto']} here" in r.output
 

@@ -258,6 +258,8 @@ def test_demo_shows_the_packaged_model_without_training(models, tmp_path):
     if per["raw"].mean() > per["kponly"].mean():
         share = (per["raw"].mean() - per["ninjadesc"].mean()) / (per["raw"].mean() - per["kponly"].mean())
         assert m["gap_closed"] == pytest.approx(share)
+    else:
+        assert m["gap_closed"] is None
     assert m["utility"]["n_pairs"] == 6 and 0 <= m["utility"]["mma@3_ninjadesc"] <= 1
     assert (out / "reconstructions.png").read_bytes() == (out / "audit" / "reconstructions.png").read_bytes()
     html = (out / "report.html").read_text()

@@ -7,6 +7,7 @@ import shutil
 
 import h5py
 import numpy as np
+import pycolmap
 import pytest
 from click.testing import CliRunner
 
@@ -16,8 +17,6 @@ from ninjadesc.config import get_preset
 from ninjadesc.sfm.gt import pose_summary, read_camera_file, read_gt, rotation_error_deg
 from ninjadesc.sfm.matching import match_descriptors, read_pairs
 from ninjadesc.utils import NinjaError
-
-pycolmap = pytest.importorskip("pycolmap")
 
 
 @pytest.fixture(scope="module")

@@ -212,7 +212,8 @@ def convert(run_dir, features, out, overwrite, weights, precision) -> None:
     _, base, net = load_run(run_dir, "cpu", weights, what="convert")
     ff = open_features(features)
     if ff.attrs.get("ninjanet"):
-        raise NinjaError(f"{features} already holds NinjaDesc (converted by {ff.attrs['ninjanet']})")
+        raise NinjaError(f"{features} already holds NinjaDesc (converted by {ff.attrs['ninjanet']}); convert the "
+                         f"base-descriptor file `ninjadesc extract --base {base.name}` wrote instead")
     if ff.attrs.get("base") != base.name or ff.attrs.get("weights_id") not in (None, base.weights_id):
         raise NinjaError(f"{features} holds {ff.attrs.get('base')}@{ff.attrs.get('weights_id')} descriptors, but "
                          f"the run was trained on {base.key}; extract with the run's base first")

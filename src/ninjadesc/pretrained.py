@@ -252,7 +252,8 @@ def build(bench: Path, out: Path, base: str = "sift", name: str | None = None, f
     cells = {row: (cell, f"{PREFIX}{name}" if row == "ninjadesc" else spec) for row, (cell, spec) in bench_cells.items()}
     for rel in RUN_FILES:
         if not (run / rel).is_file():
-            raise NinjaError(f"{run} lacks {rel}: not a finished run of this version")
+            raise NinjaError(f"{run} lacks {rel}: not a finished run of this version; finish it with "
+                             f"`ninjadesc train ... --resume --out {run}`")
     from ninjadesc.config import Config
     from ninjadesc.data.images import fingerprint_of
     from ninjadesc.evaluation.spec import refuse_sent_noise

@@ -237,5 +237,6 @@ def load_images(paths: list[Path], skip_bad: bool = False) -> tuple[list[torch.T
     if bad:
         log.warning("skipped %d unreadable image(s) of %d", len(bad), len(paths))
     if not images:
-        raise NinjaError("none of the images could be read")
+        raise NinjaError(f"none of the {len(paths)} images could be read (first: {paths[0]}); run without "
+                         f"--skip-bad-images to see why the first one fails")
     return images, kept

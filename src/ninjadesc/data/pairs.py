@@ -292,7 +292,9 @@ def sequence_pairs(sequences, cfg: Config, n_pairs: int, seed: int) -> PatchPair
             grp.append(torch.full((idx.numel(),), si, dtype=torch.long))
             pos.append(kps.xy[idx])
     if not a_all or sum(a.shape[0] for a in a_all) == 0:
-        raise NinjaError("no pairs could be cut from the sequences")
+        raise NinjaError("no pairs could be cut from the sequences: no keypoint was found in a sequence's first "
+                         "image that lands inside its other images (textureless images, or H_1_k files that do "
+                         "not map image 1 onto image k as HPatches writes them)")
     perm = torch.randperm(sum(a.shape[0] for a in a_all), generator=make_generator(seed, "seqpairs-order"))
     out = PatchPairs(torch.cat(a_all)[perm], torch.cat(p_all)[perm], torch.cat(grp)[perm], torch.cat(pos)[perm])
     return out.take(n_pairs)

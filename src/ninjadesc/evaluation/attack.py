@@ -210,7 +210,8 @@ def load_figure(folder: Path) -> dict[str, Any]:
 
     f = Path(folder) / "figure.safetensors"
     if not f.is_file():
-        raise NinjaError(f"{folder} has no figure.safetensors (an attack folder of an older version?)")
+        raise NinjaError(f"{folder} has no figure.safetensors (an attack folder of an older version?); rerun "
+                         f"`ninjadesc attack ... --out {folder}`")
     t = load_file(str(f))
     with safe_open(str(f), "pt") as h:
         meta = h.metadata()
@@ -445,5 +446,6 @@ def load_attack(folder: Path) -> dict[str, Any]:
                          f"{folder}` (add --resume to continue an interrupted one)")
     m = read_json(Path(folder) / "metrics.json")
     if "ssim" not in m:
-        raise NinjaError(f"{folder}/metrics.json is not an attack result")
+        raise NinjaError(f"{folder}/metrics.json is not an attack result; give the folder that `ninjadesc attack "
+                         f"--out` wrote")
     return m

@@ -53,7 +53,8 @@ def run_audit(images, out: Path, name: str = "sift", cache_dir=None, skip_bad: b
     targets, preds = score_attackers(images, rows, cfg, device, cache_dir, skip_bad, "audit")
     n = len(targets)
     if n == 0:
-        raise NinjaError("no photo could be audited")
+        raise NinjaError(f"no photo of the {len(images)} could be audited (every one was unreadable or had no "
+                         f"keypoints); run without --skip-bad-images to see why the first one fails")
     detector = FaceDetector()
     per_row: dict[str, Any] = {}
     ssim: dict[str, list[float]] = {}

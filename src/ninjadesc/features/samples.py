@@ -154,7 +154,8 @@ def prepare_samples(images: ImageSet, base: BaseDescriptor, cfg: Config, flips: 
     if skipped:
         log.warning("skipped %d unreadable image(s) of %d", skipped, len(images))
     if not rows:
-        raise NinjaError("no usable images: every image failed to load")
+        raise NinjaError(f"no usable images: every one of the {len(images)} failed to load; run without "
+                         f"--skip-bad-images to see why the first one fails")
     n = len(rows)
     out_img = torch.empty(n, 3, s, s)
     out_px = torch.zeros(n, kmax, 2, dtype=torch.long)
@@ -187,7 +188,8 @@ def prepare_targets(images: ImageSet, cfg: Config, flips: bool = False,
         if flips:
             out.append(crop.flip(-1))
     if not out:
-        raise NinjaError("no usable images: every image failed to load")
+        raise NinjaError(f"no usable images: every one of the {len(images)} failed to load; run without "
+                         f"--skip-bad-images to see why the first one fails")
     return torch.stack(out), kept
 
 

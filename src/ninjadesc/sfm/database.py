@@ -91,7 +91,8 @@ def write_database(path: str | Path, sizes: dict[str, tuple[int, int]], keypoint
             ids[name] = image.image_id
         for (a, b), m in (matches or {}).items():
             if a not in ids or b not in ids:
-                raise NinjaError(f"matches name an image without keypoints: {a if a not in ids else b}")
+                raise NinjaError(f"the matches name {a if a not in ids else b}, which the feature file has no "
+                                 f"keypoints for: extract features for every image the pairs name")
             db.write_matches(ids[a], ids[b], np.asarray(m, np.uint32).reshape(-1, 2))
     return ids
 
