@@ -337,7 +337,8 @@ def test_attack_on_a_run_and_a_feature_file_and_the_report(ninja_run, splits, ph
     gaps = {a["mode"]: a["gap_closed"]["mean"] for a in rep["attacks"]}
     for a in rep["attacks"]:
         assert a["gap_closed"]["mean"] == pytest.approx((raw_m - a["ssim"]) / (raw_m - kp["ssim"]), rel=1e-6)
-    assert rep["attacks"][0]["vs_reference"]["mean"] == 0
+    assert rep["attacks"][0]["vs_reference"]["mean"] == 0  # the reference against itself
+    assert rep["attacks"][1]["vs_reference"]["mean"] == pytest.approx(rep["attacks"][1]["ssim"] - rep["attacks"][0]["ssim"])
     (w,) = rep["worst_case"]  # the worst case is the attack that closes least
     assert w["descriptor"] == str(ninja_run) and w["attacks"] == ["direct", "inverse-mlp"]
     assert w["worst_case"]["gap_closed"] == pytest.approx(min(gaps.values()))
@@ -356,11 +357,10 @@ def test_attack_report_privacy_by_hand():
     raw, floor = row("raw:sift", "direct", [0.5, 0.6, 0.7]), row("mean-image", "direct", [0.2, 0.3, 0.4])
     direct, inverse = row("runs/x", "direct", [0.4, 0.5, 0.3]), row("runs/x", "inverse-mlp", [0.5, 0.5, 0.5])
     rows = [direct, inverse, raw]
-    worst = privacy(rows, [Path("d"), Path("i"), Path("r")], raw, [floor], reference=direct)
+    worst = privacy(rows, [Path("d"), Path("i"), Path("r")], raw, [floor])
     # raw 0.6, floor 0.3: direct 0.4 closes (0.6 − 0.4) / 0.3 = 2/3, the inverse 0.5 closes 1/3
     assert direct["gap_closed"]["mean"] == pytest.approx(2 / 3) and inverse["gap_closed"]["mean"] == pytest.approx(1 / 3)
     assert raw["gap_closed"]["mean"] == 0
-    assert inverse["vs_reference"]["mean"] == pytest.approx(0.1)
     (w,) = worst  # raw's own row has no worst case
     assert w["worst_case"]["attack"] == "inverse-mlp" and w["worst_case"]["gap_closed"] == pytest.approx(1 / 3)
     lo, hi = w["worst_case"]["ci"]

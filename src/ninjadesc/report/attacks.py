@@ -65,9 +65,8 @@ def _ssims(r: dict) -> list[float]:
     return r["per_image"]["ssim"]
 
 
-def privacy(rows: list[dict], folders: list[Path], raw: dict, floors: list[dict], reference: dict | None = None,
-            seed: int = 0) -> list[dict]:
-    """Add ``gap_closed`` (and ``vs_reference``) to each row in place; return each descriptor's worst case.
+def privacy(rows: list[dict], folders: list[Path], raw: dict, floors: list[dict], seed: int = 0) -> list[dict]:
+    """Add ``gap_closed`` to each row in place; return each descriptor's worst case.
 
     rows: attack results (``load_attack``) of the same test images as raw's attacker ``raw`` and the
     descriptor-free ``floors`` (keypoints only, mean image). Each attack is paired per image with
@@ -75,8 +74,7 @@ def privacy(rows: list[dict], folders: list[Path], raw: dict, floors: list[dict]
     against raw's of another). ``gap_closed`` is (raw − attack) / (raw − floor) in mean SSIM with its
     95 % paired-bootstrap interval (:func:`~ninjadesc.evaluation.stats.paired_privacy`); the worst
     case of a descriptor is the attack that closes least, its interval resampling that choice
-    (:func:`~ninjadesc.evaluation.stats.worst_case_privacy`). ``vs_reference``: mean SSIM of the row −
-    the reference attack's, paired (negative = the row's attacker recovers less).
+    (:func:`~ninjadesc.evaluation.stats.worst_case_privacy`).
     """
     for r, f in zip(rows, folders):
         if r.get("seed") != raw.get("seed"):
@@ -87,8 +85,6 @@ def privacy(rows: list[dict], folders: list[Path], raw: dict, floors: list[dict]
     groups: dict[str, dict[str, list[float]]] = {}
     for r, f in zip(rows, folders):
         r["gap_closed"] = paired_privacy(_ssims(raw), _ssims(r), fl, seed)["gap_closed"]
-        if reference is not None:
-            r["vs_reference"] = paired_diff(_ssims(reference), _ssims(r), seed)
         if r["descriptor"] in {raw["descriptor"], *(x["descriptor"] for x in floors)}:
             continue  # raw's and the floors' own rows have no worst case to report
         g = groups.setdefault(r["descriptor"], {})
@@ -137,11 +133,9 @@ def attack_report(folders: list[Path], out: Path, raw: Path | None = None, floor
             f"{n}: {len(r['per_image']['names'])}" for n, r in named) + "); compare attacks of one test set")
     worst: list[dict[str, Any]] = []
     if raw is not None:
-        worst = privacy(rows, list(folders), extra["raw"][0], extra["floor"],
-                        extra["reference"][0] if reference else None)
-    elif reference is not None:
-        for r in rows:
-            r["vs_reference"] = paired_diff(_ssims(extra["reference"][0]), _ssims(r))
+        worst = privacy(rows, list(folders), extra["raw"][0], extra["floor"])
+    for r in rows if reference is not None else []:  # mean SSIM of the row − the reference's, paired per photo
+        r["vs_reference"] = paired_diff(_ssims(extra["reference"][0]), _ssims(r))
     out.mkdir(parents=True, exist_ok=True)
     md = attack_table(rows)
     if worst:
