@@ -223,6 +223,13 @@ def read_or_skip(path: str | Path, skip_bad: bool) -> torch.Tensor | None:
         return None
 
 
+def none_readable(n: int, first: str | Path | None = None) -> NinjaError:
+    """The error for a set of ``n`` images of which ``--skip-bad-images`` skipped every one."""
+    at = f" (first: {first})" if first is not None else ""
+    return NinjaError(f"none of the {n} images could be read{at}; run without --skip-bad-images to see why the "
+                      f"first one fails")
+
+
 def load_images(paths: list[Path], skip_bad: bool = False) -> tuple[list[torch.Tensor], list[int]]:
     """Read many images; returns (images, indices kept). With ``skip_bad`` unreadable files are
     skipped and counted in the log, otherwise the first one raises."""
@@ -237,6 +244,5 @@ def load_images(paths: list[Path], skip_bad: bool = False) -> tuple[list[torch.T
     if bad:
         log.warning("skipped %d unreadable image(s) of %d", len(bad), len(paths))
     if not images:
-        raise NinjaError(f"none of the {len(paths)} images could be read (first: {paths[0]}); run without "
-                         f"--skip-bad-images to see why the first one fails")
+        raise none_readable(len(paths), paths[0])
     return images, kept

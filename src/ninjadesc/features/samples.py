@@ -20,7 +20,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from ninjadesc.config import Config
-from ninjadesc.data.images import ImageSet, downsample_to, read_or_skip, resize_crop, to_gray
+from ninjadesc.data.images import ImageSet, downsample_to, none_readable, read_or_skip, resize_crop, to_gray
 from ninjadesc.features.descriptors import DESCRIPTOR_DIM, BaseDescriptor
 from ninjadesc.features.keypoints import detect_with
 from ninjadesc.features.patches import keypoint_patches
@@ -154,8 +154,7 @@ def prepare_samples(images: ImageSet, base: BaseDescriptor, cfg: Config, flips: 
     if skipped:
         log.warning("skipped %d unreadable image(s) of %d", skipped, len(images))
     if not rows:
-        raise NinjaError(f"no usable images: every one of the {len(images)} failed to load; run without "
-                         f"--skip-bad-images to see why the first one fails")
+        raise none_readable(len(images), images.paths[0] if len(images) else None)
     n = len(rows)
     out_img = torch.empty(n, 3, s, s)
     out_px = torch.zeros(n, kmax, 2, dtype=torch.long)
@@ -188,8 +187,7 @@ def prepare_targets(images: ImageSet, cfg: Config, flips: bool = False,
         if flips:
             out.append(crop.flip(-1))
     if not out:
-        raise NinjaError(f"no usable images: every one of the {len(images)} failed to load; run without "
-                         f"--skip-bad-images to see why the first one fails")
+        raise none_readable(len(images), images.paths[0] if len(images) else None)
     return torch.stack(out), kept
 
 

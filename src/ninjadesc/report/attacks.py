@@ -82,16 +82,19 @@ def privacy(rows: list[dict], folders: list[Path], raw: dict, floors: list[dict]
                              f"the gap closed pairs each attack with raw's attacker of the same seed; attack raw "
                              f"again with --seed {r.get('seed')} (or this descriptor with raw's seed)")
     fl = [_ssims(x) for x in floors]
-    groups: dict[str, dict[str, list[float]]] = {}
+    groups: dict[str, dict[str, dict]] = {}  # descriptor → {attack name: row}
     for r, f in zip(rows, folders):
-        r["gap_closed"] = paired_privacy(_ssims(raw), _ssims(r), fl, seed)["gap_closed"]
         if r["descriptor"] in {raw["descriptor"], *(x["descriptor"] for x in floors)}:
-            continue  # raw's and the floors' own rows have no worst case to report
+            # raw's and the floors' own rows: a gap closed (0 % for raw), no worst case to report
+            r["gap_closed"] = paired_privacy(_ssims(raw), _ssims(r), fl, seed)["gap_closed"]
+            continue
         g = groups.setdefault(r["descriptor"], {})
-        g[r["mode"] if r["mode"] not in g else f"{r['mode']} ({f.name})"] = _ssims(r)
+        g[r["mode"] if r["mode"] not in g else f"{r['mode']} ({f.name})"] = r
     out = []
     for desc, attacks in groups.items():
-        w = worst_case_privacy(_ssims(raw), attacks, fl, seed)
+        w = worst_case_privacy(_ssims(raw), {n: _ssims(r) for n, r in attacks.items()}, fl, seed)
+        for n, r in attacks.items():  # each attack's own gap closed, from the same call
+            r["gap_closed"] = {"mean": w["attacks"][n]["gap_closed"], "ci": w["attacks"][n]["ci"]}
         out.append({"descriptor": desc, "attacks": list(attacks), "worst_case": w["worst_case"]})
     return out
 
@@ -124,18 +127,20 @@ def attack_report(folders: list[Path], out: Path, raw: Path | None = None, floor
         raise NinjaError("the gap closed needs both raw's attacker (--raw) and at least one floor (--floor: the "
                          "kponly:BASE or mean-image attack)")
     rows = [load_attack(f) for f in folders]
-    extra = {"raw": [load_attack(raw)] if raw else [], "floor": [load_attack(f) for f in floors],
-             "reference": [load_attack(reference)] if reference else []}
-    named = [(str(f), r) for f, r in zip(folders, rows)] + [(f"--{k} {v['descriptor']}", v)
-                                                           for k, vs in extra.items() for v in vs]
+    raw_m = load_attack(raw) if raw else None
+    floor_ms = [load_attack(f) for f in floors]
+    ref_m = load_attack(reference) if reference else None
+    named = [(str(f), r) for f, r in zip(folders, rows)] + [(f"--floor {f}", m) for f, m in zip(floors, floor_ms)]
+    named += [(f"--raw {raw}", raw_m)] if raw_m else []
+    named += [(f"--reference {reference}", ref_m)] if ref_m else []
     if len({tuple(r["per_image"]["names"]) for _, r in named}) > 1:
         raise NinjaError("the attack folders were scored on different test images (" + ", ".join(
             f"{n}: {len(r['per_image']['names'])}" for n, r in named) + "); compare attacks of one test set")
     worst: list[dict[str, Any]] = []
-    if raw is not None:
-        worst = privacy(rows, list(folders), extra["raw"][0], extra["floor"])
-    for r in rows if reference is not None else []:  # mean SSIM of the row − the reference's, paired per photo
-        r["vs_reference"] = paired_diff(_ssims(extra["reference"][0]), _ssims(r))
+    if raw_m is not None:
+        worst = privacy(rows, list(folders), raw_m, floor_ms)
+    for r in rows if ref_m is not None else []:  # mean SSIM of the row − the reference's, paired per photo
+        r["vs_reference"] = paired_diff(_ssims(ref_m), _ssims(r))
     out.mkdir(parents=True, exist_ok=True)
     md = attack_table(rows)
     if worst:
