@@ -478,6 +478,18 @@ def test_training_throughput_times_the_joint_step_the_preset_trains(monkeypatch)
     assert r["amp"] == "bfloat16" and r["joint_theta_step_amp"] is False
     assert "Θ-step's pass through Φ in fp32" in format_report({"preset": "tiny", "training": r,
                                                                "environment": {"cpu": "x", "torch_threads": 1}})
+    # joint_stage.inverse_target=image: every timed Θ-step takes Ψ's term through a raw-base attacker
+    phi_bases = []
+    real_theta_step = stages.theta_step
+    monkeypatch.setattr(stages, "theta_step",
+                        lambda *a, **k: (phi_bases.append(k.get("phi_base")), real_theta_step(*a, **k))[1])
+    cfg = get_preset("tiny").with_overrides({"joint_stage.inverse_ratio": 0.3, "joint_stage.lam": 1.0,
+                                             "joint_stage.inverse_target": "image"})
+    r = training_throughput(cfg, 1, steps=1)
+    assert phi_bases and all(p is not None and not any(q.requires_grad for q in p.parameters()) for p in phi_bases)
+    assert r["joint_inverse_target"] == "image" and r["joint_theta_step_log"]["inverse_theta"] > 0
+    assert "through a raw-base attacker" in format_report({"preset": "tiny", "training": r,
+                                                           "environment": {"cpu": "x", "torch_threads": 1}})
 
 
 @pytest.fixture

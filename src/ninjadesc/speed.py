@@ -241,9 +241,9 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     from ninjadesc.models.inverse import INVERSE_LR
     from ninjadesc.models.inversion import build_inversion, invert
     from ninjadesc.models.ninjanet import NinjaNet
-    from ninjadesc.training.stages import (MultiForward, inverse_weight, joint_inverse, joint_lr, phi_step,
-                                           psi_pool_steps, psi_step, sent_descriptors, theta_step, theta_step_amp,
-                                           utility_terms)
+    from ninjadesc.training.stages import (MultiForward, inverse_target, inverse_weight, joint_inverse, joint_lr,
+                                           phi_step, psi_pool_steps, psi_step, sent_descriptors, theta_step,
+                                           theta_step_amp, utility_terms)
 
     dev = torch.device("cpu")
     amp = amp_dtype(cfg.runtime.amp, dev)
@@ -278,6 +278,9 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
     mu = inverse_weight(cfg, lam)  # as stage 3 weighs Ψ; no Ψ without it
     psi = joint_inverse(cfg) if mu else None
     opt_psi = torch.optim.Adam(psi.parameters(), lr=INVERSE_LR) if psi is not None else None
+    # joint_stage.inverse_target=image: Ψ's term goes on through a frozen raw-base attacker Φ_b
+    phi_base = (build_inversion(cfg.inversion.arch, cfg.ninja.dim, cfg.inversion.widths).eval().requires_grad_(False)
+                if psi is not None and inverse_target(cfg) == "image" else None)
     # stage 3's further Ψ-steps (joint_stage.psi_steps − 1) draw from the training keypoints' base
     # descriptors: a pool of random unit vectors of that size costs the same
     pool = (torch.nn.functional.normalize(torch.randn(20_000, cfg.ninja.dim), dim=1)
@@ -298,7 +301,7 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
             t = time.perf_counter()
             last.update(theta_step(sent, theta, phi, opt_t, lam, pa, pp, joint_batches[0], recon, s, theta_amp,
                                    psi, mu, terms=terms, project=bool(jc.utility_projection),
-                                   floor=jc.projection_floor))
+                                   floor=jc.projection_floor, phi_base=phi_base))
             t1 = time.perf_counter()
             for b in joint_batches:
                 phi_step(sent, phi, phi, opt_phi, b, recon, s, amp)
@@ -323,6 +326,7 @@ def training_throughput(cfg: Config, repeats: int, steps: int = 5, row_s: float 
             "joint_image_batch": jc.image_batch, "joint_patch_batch": jc.patch_batch, "joint_phi_steps": jc.phi_steps,
             "attacker_images_per_s": att, "joint_images_per_s": joint, "joint_with_inverse_adversary": psi is not None,
             "joint_psi_steps": jc.psi_steps if psi is not None else 0,
+            "joint_inverse_target": inverse_target(cfg) if psi is not None else None,
             "joint_theta_step_amp": theta_amp is not None, "joint_step_s": joint_step_s, "joint_step_share": share,
             # the cpu preset's stage 3 at this rate: epochs × steps_per_epoch joint steps
             "stage3_estimate_s": joint_step_s * jc.epochs * jc.steps_per_epoch,
@@ -420,6 +424,7 @@ def format_report(res: dict[str, Any]) -> str:
                   f"  joint step    {j['per_s']:.1f} images/s [{j['per_s_min']:.1f}–{j['per_s_max']:.1f}]"
                   + (f" (with {t.get('joint_psi_steps', 1)} Ψ-step{'s' if t.get('joint_psi_steps', 1) > 1 else ''})"
                      if t.get("joint_with_inverse_adversary") else "")
+                  + (" (Ψ's term through a raw-base attacker)" if t.get("joint_inverse_target") == "image" else "")
                   + (" (utility projection)" if t.get("joint_utility_projection") else "")
                   + (" (the Θ-step's pass through Φ in fp32)"
                      if t["amp"] != "fp32" and t.get("joint_theta_step_amp") is False else "")]
