@@ -10,6 +10,7 @@ from click.testing import CliRunner
 from conftest import bench_args
 
 from ninjadesc.cli import cli
+from ninjadesc.config import Config
 from ninjadesc.features.featurefile import read_features
 from ninjadesc.pretrained import sha256
 
@@ -164,6 +165,8 @@ def test_a_later_bench_of_the_packaged_model_goes_into_its_card(models, photo_se
     assert r.exit_code == 0, r.output
     res = json.loads((bench / "results.json").read_text())
     assert res["model_ninjanet_sha256"] == sha256(folder / "ninjanet.safetensors")
+    # the model's own training settings beside the bench's (the bench trained nothing)
+    assert res["model_config"] == Config.load(folder / "config.yaml").to_dict()
     row = res["bases"]["sift"]["rows"]["lam_1"]
     for _ in range(2):  # recording the same bench twice keeps one record
         r = CliRunner().invoke(cli, ["card", "--model", "tiny", "--add-bench", str(bench / "results.json")])

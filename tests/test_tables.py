@@ -56,14 +56,14 @@ def test_the_baseline_sentence_names_who_is_ahead_only_on_both_axes():
 
     ninja = row(35.0, [33.0, 37.0], -2.4)
     ahead = _against_baseline(ninja, row(20.0, [18.0, 22.0], -40.0, 2))
-    assert ahead.startswith("NinjaDesc is ahead of the m = 2 subspaces on both axes (35 % [33, 37] against 20 %")
+    assert ahead.startswith("NinjaDesc is ahead of the m = 2 subspaces on both axes (NinjaDesc 35 % [33, 37] against 20 %")
     assert "97.6 % against 60.0 %" in ahead and "overlap" not in ahead
     behind = _against_baseline(ninja, row(36.0, [34.0, 38.0], 0.0, 4))
     assert behind.startswith("The m = 4 subspaces are ahead of NinjaDesc") and "intervals overlap" in behind
     trade = _against_baseline(ninja, row(60.0, [55.0, 65.0], -40.0, 4))
     assert "neither is ahead" in trade and "the m = 4 subspaces hide more and match less" in trade
     matched = _against_baseline(ninja, row(52.0, [50.0, 54.0], -2.6, 4))  # 0.2 points of MMA@3 apart
-    assert matched.startswith("At matched utility the m = 4 subspaces hide more (35 % [33, 37] against 52 %")
+    assert matched.startswith("At matched utility the m = 4 subspaces hide more (NinjaDesc 35 % [33, 37] against 52 %")
     tie = _against_baseline(ninja, row(33.0, [31.0, 34.0], -2.1, 2))
     assert tie.startswith("At matched utility neither NinjaDesc nor the m = 2 subspaces hide more")
     assert "lack a worst case" in _against_baseline(ninja, row(None, None, -40.0, 2))

@@ -271,6 +271,8 @@ def summarise(per_base: dict[str, Any], bench: Cells) -> dict[str, Any]:
         if sigma:  # --model noise:SIGMA:…: those weights, sent with noise
             out["model_noise"] = sigma
         model_cfg = Config.load(folder / "config.yaml")
+        # the settings the model was trained with: ``config`` is the bench's, which trained nothing
+        out["model_config"] = model_cfg.to_dict()
     total = 0.0
     mean_wall = 0.0
     for base, b in per_base.items():

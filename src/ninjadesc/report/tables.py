@@ -147,8 +147,9 @@ def _against_baseline(ninja: dict[str, Any], x: dict[str, Any]) -> str:
     if None in (wn, wx, un, ux):
         return f"{Who} {lack} a worst case or an MMA@3 to compare."
     cn, cx = (ninja.get("worst_case") or {}).get("ci"), (x.get("worst_case") or {}).get("ci")
-    figures = (f"{wn:.0f} %{_ci(cn, '{:.0f}')} against {wx:.0f} %{_ci(cx, '{:.0f}')} of the gap closed in the "
-               f"worst case, at {un:.1f} % against {ux:.1f} % of raw MMA@3")
+    # NinjaDesc's figure first, named, so that neither can be read as the other's
+    figures = (f"NinjaDesc {wn:.0f} %{_ci(cn, '{:.0f}')} against {wx:.0f} %{_ci(cx, '{:.0f}')} of the gap closed "
+               f"in the worst case, at {un:.1f} % against {ux:.1f} % of raw MMA@3")
     overlap = bool(cn and cx and cn[0] <= cx[1] and cx[0] <= cn[1])
     if abs(un - ux) <= MATCHED_MMA:
         if overlap:
