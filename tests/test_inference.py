@@ -236,6 +236,44 @@ def test_convert_and_extract_cli_with_precision(run_folder, photo_sets, tmp_path
     assert r.exit_code == 2 and "not both" in r.output
 
 
+def test_convert_and_extract_send_noise(run_folder, photo_sets, tmp_path):
+    """`--noise SIGMA` writes exactly the descriptors `noise:SIGMA:RUN` measures (add_noise on the
+    NinjaDesc the same command writes without it), still unit norm, and says so in the file; it is
+    refused without a NinjaNet and for a sigma that is not positive."""
+    from ninjadesc.features.noise import add_noise
+
+    runner = CliRunner()
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--base", "sift", "--preset", "tiny",
+                            "--out", str(tmp_path / "sift.h5")])
+    assert r.exit_code == 0, r.output
+    files = {}
+    for name, extra in (("clean", []), ("noisy", ["--noise", "0.15"])):
+        r = runner.invoke(cli, ["convert", "--run", str(run_folder), "--features", str(tmp_path / "sift.h5"),
+                                "--precision", "fp32", "--out", str(tmp_path / f"{name}.h5"), *extra])
+        assert r.exit_code == 0, r.output
+        files[name] = read_features(tmp_path / f"{name}.h5")
+    (clean, clean_attrs), (noisy, attrs) = files["clean"], files["noisy"]
+    assert attrs["noise_sigma"] == 0.15 and "noise_sigma" not in clean_attrs and attrs["ninjanet"]
+    for name, f in noisy.items():
+        want = add_noise(torch.from_numpy(clean[name].descriptors), 0.15).numpy()
+        assert np.abs(f.descriptors - want).max() < 1e-6
+        assert np.allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=1e-5)
+        assert np.abs(f.descriptors - clean[name].descriptors).max() > 0.01  # the noise is there
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--run", str(run_folder), "--preset",
+                            "tiny", "--precision", "fp32", "--noise", "0.15", "--out", str(tmp_path / "direct.h5")])
+    assert r.exit_code == 0, r.output
+    direct, dattrs = read_features(tmp_path / "direct.h5")
+    assert dattrs["noise_sigma"] == 0.15
+    for name, f in direct.items():
+        assert np.abs(f.descriptors - noisy[name].descriptors).max() < 1e-5
+    r = runner.invoke(cli, ["extract", "--images", str(photo_sets["test"]), "--base", "sift", "--noise", "0.15",
+                            "--out", str(tmp_path / "x.h5")])
+    assert r.exit_code == 2 and "needs --run" in r.output
+    r = runner.invoke(cli, ["convert", "--run", str(run_folder), "--features", str(tmp_path / "sift.h5"),
+                            "--noise", "-1", "--out", str(tmp_path / "bad.h5")])
+    assert r.exit_code != 0 and "positive number" in r.output and not (tmp_path / "bad.h5").exists()
+
+
 def test_precision_report(run_folder, sequences, tmp_path):
     r = CliRunner().invoke(cli, ["precision", "--run", str(run_folder), "--sequences", str(sequences),
                                  "--preset", "tiny", "--out", str(tmp_path / "p.json")])

@@ -152,6 +152,18 @@ def _run_label(run_dir: str) -> str:
 
 
 OVERWRITE_OPTION = click.option("--overwrite", is_flag=True, help="replace --out if it exists (refused otherwise)")
+NOISE_OPTION = click.option("--noise", type=float, default=None,
+                            help="send NinjaDesc with Gaussian noise of this relative norm (e.g. 0.15: less "
+                                 "matching, more privacy; the descriptors noise:SIGMA:RUN measures)")
+
+
+def _noisy(encoder, noise: float | None, attrs: dict) -> tuple:
+    """``encoder`` and the file's ``attrs``, with ``--noise`` applied to both when given."""
+    if noise is None:
+        return encoder, attrs
+    from ninjadesc.features.noise import NoisyEncoder
+
+    return NoisyEncoder(encoder, noise), {**attrs, "noise_sigma": float(noise)}
 
 
 @cli.command(epilog=example('ninjadesc extract --images photos/ --base sift --out sift.h5', 'ninjadesc extract --images photos/ --run runs/sift_l10 --out ninjadesc.h5'), short_help='Detect and describe a folder of images into one .h5.')
@@ -166,8 +178,10 @@ OVERWRITE_OPTION = click.option("--overwrite", is_flag=True, help="replace --out
 @OVERWRITE_OPTION
 @click.option("--skip-bad-images", is_flag=True, help="skip unreadable images (listed) instead of stopping")
 @PRECISION_OPTION
+@NOISE_OPTION
 @config_options(set_example="keypoints.match_max_keypoints=4000")
-def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_images, precision, cfg: Config) -> None:
+def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_images, precision, noise,
+            cfg: Config) -> None:
     """Detect and describe every image of a folder into one HDF5 feature file (hloc layout)."""
     from ninjadesc.features.descriptors import build_base
     from ninjadesc.features.extract import main
@@ -178,6 +192,9 @@ def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_i
     if run_dir is None and click.get_current_context().get_parameter_source("precision") != ParameterSource.DEFAULT:
         raise click.UsageError("--precision sets NinjaNet's arithmetic: it needs --run RUN (base descriptors "
                                "are written as the base computes them)")
+    if run_dir is None and noise is not None:
+        raise click.UsageError("--noise is sent on NinjaDesc: it needs --run RUN (for noisy base descriptors "
+                               "use the noise:SIGMA:raw:NAME spec of the evaluation commands)")
     encoder, attrs = None, None
     if run_dir is not None:
         from ninjadesc.evaluation.spec import load_run
@@ -185,7 +202,7 @@ def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_i
 
         _, b, net = load_run(run_dir, "cpu", weights, what="extract")
         encoder = build_encoder(net, precision)
-        attrs = {"ninjanet": _run_label(run_dir), "precision": encoder.precision}
+        encoder, attrs = _noisy(encoder, noise, {"ninjanet": _run_label(run_dir), "precision": encoder.precision})
     else:
         b = build_base(base, weights, "cpu")
     s = main(cfg, images, b, out, detector, encoder, skip_bad=skip_bad_images, extra_attrs=attrs)
@@ -200,7 +217,8 @@ def extract(images, base, run_dir, weights, detector, out, overwrite, skip_bad_i
 @OVERWRITE_OPTION
 @click.option("--weights", type=click.Path(dir_okay=False), default=None, help="the base's weight file, if moved")
 @PRECISION_OPTION
-def convert(run_dir, features, out, overwrite, weights, precision) -> None:
+@NOISE_OPTION
+def convert(run_dir, features, out, overwrite, weights, precision, noise) -> None:
     """Convert a feature file of base descriptors into NinjaDesc (keypoints unchanged; streamed in
     chunks, written atomically)."""
     from ninjadesc.evaluation.spec import load_run
@@ -218,8 +236,8 @@ def convert(run_dir, features, out, overwrite, weights, precision) -> None:
         raise NinjaError(f"{features} holds {ff.attrs.get('base')}@{ff.attrs.get('weights_id')} descriptors, but "
                          f"the run was trained on {base.key}; extract with the run's base first")
     enc = build_encoder(net, precision)
-    s = convert_file(ff.path, out, enc, net.dim,
-                     {**ff.attrs, "ninjanet": _run_label(run_dir), "precision": enc.precision}, out_dim=net.out_dim)
+    enc, attrs = _noisy(enc, noise, {**ff.attrs, "ninjanet": _run_label(run_dir), "precision": enc.precision})
+    s = convert_file(ff.path, out, enc, net.dim, attrs, out_dim=net.out_dim)
     click.echo(f"converted {s['images']} images ({s['descriptors']} descriptors) to NinjaDesc: {out} — "
                f"{s['descriptors_per_s']:.3g} descriptors/s, peak memory {s['peak_rss_mib']:.0f} MiB")
 

@@ -78,3 +78,18 @@ def add_noise(x: torch.Tensor, sigma: float, seed: int = 0) -> torch.Tensor:
     y = xd + sigma * norm * n.to(x.device) / np.sqrt(x.shape[1])
     y = y * (norm / y.norm(dim=1, keepdim=True).clamp_min(1e-30))
     return y.to(x.dtype)
+
+
+class NoisyEncoder:
+    """An encoder (``(N, D_in)`` → ``(N, D)``, e.g. a folded NinjaNet) whose output is sent with
+    :func:`add_noise` at ``sigma``: what ``extract --run … --noise`` and ``convert --noise`` write,
+    the same descriptors ``noise:SIGMA:SPEC`` measures."""
+
+    def __init__(self, encoder, sigma: float):
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise NinjaError(f"--noise must be a positive number (the noise's relative norm, e.g. 0.15), got {sigma}")
+        self.encoder, self.sigma = encoder, float(sigma)
+        self.precision, self.device = encoder.precision, getattr(encoder, "device", torch.device("cpu"))
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return add_noise(self.encoder(x), self.sigma)
