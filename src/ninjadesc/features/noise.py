@@ -54,6 +54,14 @@ def hashed_normal(h: np.ndarray, dim: int) -> np.ndarray:
     return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
 
 
+def check_sigma(sigma: float, what: str = "the noise's sigma") -> float:
+    """``sigma`` as a float, refused unless it is a finite positive number (``what`` names it in the error)."""
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise NinjaError(f"{what} must be a positive number (the noise's norm relative to the descriptor's, "
+                         f"e.g. 0.15), got {sigma}")
+    return float(sigma)
+
+
 def add_noise(x: torch.Tensor, sigma: float, seed: int = 0) -> torch.Tensor:
     """Descriptors ``x`` ``(N, D)`` with Gaussian noise whose expected norm is ``sigma`` times each
     row's norm (``sigma · ‖x‖ · n / √D``, ``n`` standard normal), rescaled back to the row's norm:
@@ -64,8 +72,7 @@ def add_noise(x: torch.Tensor, sigma: float, seed: int = 0) -> torch.Tensor:
     constant (a reparameterised sample) and a NinjaNet can be trained through the noise it will be
     sent with (``joint_stage.train_noise``). Rows are processed in chunks of ``CHUNK`` (the draws
     are per row, so chunking does not change them)."""
-    if not (np.isfinite(sigma) and sigma > 0):
-        raise NinjaError(f"the noise's sigma must be a positive number, got {sigma}")
+    check_sigma(sigma)
     if x.ndim != 2:
         raise NinjaError(f"add_noise takes descriptors (N, D), got shape {tuple(x.shape)}")
     if x.shape[0] == 0:
@@ -86,9 +93,8 @@ class NoisyEncoder:
     the same descriptors ``noise:SIGMA:SPEC`` measures."""
 
     def __init__(self, encoder, sigma: float):
-        if not (np.isfinite(sigma) and sigma > 0):
-            raise NinjaError(f"--noise must be a positive number (the noise's relative norm, e.g. 0.15), got {sigma}")
-        self.encoder, self.sigma = encoder, float(sigma)
+        # checked here, before any image is read or file written
+        self.encoder, self.sigma = encoder, check_sigma(sigma, "--noise")
         self.precision, self.device = encoder.precision, getattr(encoder, "device", torch.device("cpu"))
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
